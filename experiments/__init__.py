@@ -1,0 +1,1 @@
+"""Programs users run: trial protocols, benchmarks and reports."""

@@ -1,0 +1,189 @@
+"""Clutter generation: the paper's "Cluttered" (poured from a shaken box) and "Random Arranged" layouts.
+
+Both settle in a physics-only plant (table, bin and the objects; the robot waits at home out of the way) and are
+deterministic for the scenario's seed:
+
+- `cluttered`: the objects start inside a box of `clutter.box_size` held just above the table centre, stacked
+  in layers with random orientations (the shaken box), and fall onto the table as the box is lifted away. Objects
+  that bounce out of the clutter region are poured again on top of the pile (up to `MAX_POURS` times).
+- `arranged`: each object takes its most natural resting pose (`ObjectModel.rest_rotations[0]`: bottles and mugs
+  upright, boxes flat) with a random yaw, placed without overlap inside the region by rejection sampling.
+"""
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.multibody.plant import AddMultibodyPlant
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from scipy.spatial.transform import Rotation
+
+from station.object_bodies import add_object
+from station.objects import ObjectModel
+from station.scenario import Scenario, ScenarioError
+from station.scene import Scene, choose_objects
+
+MAX_POURS = 3
+ARRANGE_GAP = 0.01  # m between footprints of arranged objects
+SETTLED_SPEED = 0.02  # m/s: an object moving slower than this counts as at rest
+
+
+class ClutterError(RuntimeError):
+    """The objects could not be laid out (e.g. too many arranged objects for the region)."""
+
+
+@dataclass
+class SettleReport:
+    wall_time: float
+    sim_time: float
+    pours: int
+    max_speed: float
+
+
+def generate_scene(scenario: Scenario, report: list | None = None) -> Scene:
+    """Chooses the scenario's objects, lays them out with `clutter.mode` and settles them."""
+    objects = choose_objects(scenario.objects, scenario.seed)
+    models = [o.load() for o in objects]
+    mode = scenario.clutter.mode
+    if mode == "none":
+        raise ScenarioError("clutter.mode 'none' loads clutter.scene_file; there is nothing to generate")
+    rng = np.random.default_rng([scenario.seed, 202])
+    start = time.perf_counter()
+    if not models:
+        return Scene(objects=[], seed=scenario.seed, mode=mode, settled=True)
+    if mode == "cluttered":
+        poses = _box_poses(models, scenario, rng)
+    else:
+        poses = _arranged_poses(models, scenario, rng)
+    settler = _Settler(models, scenario)
+    poses, pours, sim_time = settler.settle(poses, rng, pour_again=(mode == "cluttered"))
+    max_speed = settler.max_speed()
+    if report is not None:
+        report.append(SettleReport(time.perf_counter() - start, sim_time, pours, max_speed))
+    return Scene(objects=[o.with_pose(X) for o, X in zip(objects, poses, strict=True)], seed=scenario.seed,
+                 mode=mode, settled=True)
+
+
+def _random_rotation(rng: np.random.Generator) -> RotationMatrix:
+    return RotationMatrix(Rotation.random(random_state=rng.integers(2**31)).as_matrix())
+
+
+def _box_poses(models: list[ObjectModel], scenario: Scenario, rng: np.random.Generator,
+               base_z: float | None = None) -> list[RigidTransform]:
+    """Objects stacked in layers inside the box above the table centre, random orientations, no overlap."""
+    c = scenario.clutter
+    radii = np.array([m.bounding_radius for m in models])
+    cell = 2.0 * radii.max() + 0.005
+    per_row = max(1, int(c.box_size // cell))
+    z = (c.drop_height if base_z is None else base_z) + radii.max()
+    order = rng.permutation(len(models))
+    slots = {}
+    for k, i in enumerate(order):
+        layer, pos = divmod(k, per_row * per_row)
+        row, col = divmod(pos, per_row)
+        offset = (np.array([row, col]) - (per_row - 1) / 2.0) * cell
+        jitter = rng.uniform(-0.25, 0.25, 2) * max(cell - 2 * radii[i], 0.0)
+        xy = np.asarray(c.center) + offset + jitter
+        slots[i] = RigidTransform(_random_rotation(rng), [xy[0], xy[1], z + layer * cell])
+    return [slots[i] for i in range(len(models))]
+
+
+def _footprint_radius(model: ObjectModel, R: np.ndarray) -> float:
+    v = model.visual_mesh.vertices @ R.T
+    return float(np.max(np.linalg.norm(v[:, :2], axis=1)))
+
+
+def _arranged_poses(models: list[ObjectModel], scenario: Scenario, rng: np.random.Generator,
+                    ) -> list[RigidTransform]:
+    c = scenario.clutter
+    half = np.asarray(c.extent) / 2.0
+    placed: list[tuple[np.ndarray, float]] = []
+    poses = []
+    for model in models:
+        yaw = RotationMatrix.MakeZRotation(rng.uniform(-np.pi, np.pi))
+        R = (yaw @ RotationMatrix(model.rest_rotations[0])).matrix()
+        r = _footprint_radius(model, R)
+        for _ in range(2000):
+            xy = np.asarray(c.center) + rng.uniform(-half + r, half - r) if np.all(half > r) else None
+            if xy is None:
+                break
+            if all(np.linalg.norm(xy - p) >= r + q + ARRANGE_GAP for p, q in placed):
+                break
+        else:
+            xy = None
+        if xy is None:
+            raise ClutterError(f"cannot arrange {len(models)} objects without overlap in a "
+                               f"{c.extent[0]:.2f} x {c.extent[1]:.2f} m region (failed at {model.name}); "
+                               "use fewer objects or a larger clutter.extent")
+        placed.append((xy, r))
+        z = model.rest_height(R) + 0.002
+        poses.append(RigidTransform(RotationMatrix(R), [xy[0], xy[1], z]))
+    return poses
+
+
+class _Settler:
+    """A physics-only plant (table, bin, objects) that drops and settles objects."""
+
+    def __init__(self, models: list[ObjectModel], scenario: Scenario):
+        from station.station import add_environment
+
+        self._scenario = scenario
+        builder = DiagramBuilder()
+        plant, _ = AddMultibodyPlant(scenario.plant, builder)
+        add_environment(plant)
+        self._bodies = [add_object(plant, m, i) for i, m in enumerate(models)]
+        plant.Finalize()
+        self._plant = plant
+        self._models = models
+        self._diagram = builder.Build()
+        self._simulator = Simulator(self._diagram)
+        self._context = self._simulator.get_mutable_context()
+        self._plant_context = plant.GetMyMutableContextFromRoot(self._context)
+
+    def _poses(self) -> list[RigidTransform]:
+        return [self._plant.EvalBodyPoseInWorld(self._plant_context, b) for b in self._bodies]
+
+    def max_speed(self) -> float:
+        speeds = [np.linalg.norm(self._plant.EvalBodySpatialVelocityInWorld(self._plant_context, b)
+                                 .translational()) for b in self._bodies]
+        return float(max(speeds, default=0.0))
+
+    def _outside(self, poses: list[RigidTransform]) -> list[int]:
+        c = self._scenario.clutter
+        half = np.asarray(c.extent) / 2.0 + 0.02
+        return [i for i, X in enumerate(poses)
+                if np.any(np.abs(X.translation()[:2] - np.asarray(c.center)) > half) or X.translation()[2] < 0]
+
+    def settle(self, poses: list[RigidTransform], rng: np.random.Generator, pour_again: bool,
+               ) -> tuple[list[RigidTransform], int, float]:
+        for body, X in zip(self._bodies, poses, strict=True):
+            self._plant.SetFreeBodyPose(self._plant_context, body, X)
+            self._plant.SetFreeBodySpatialVelocity(body, _zero_velocity(), self._plant_context)
+        duration = self._scenario.clutter.settle_time
+        self._simulator.AdvanceTo(self._context.get_time() + duration)
+        pours = 1
+        while pour_again and pours < MAX_POURS:
+            current = self._poses()
+            outside = self._outside(current)
+            if not outside:
+                break
+            top = max(X.translation()[2] for X in current) + 0.02
+            again = _box_poses([self._models[i] for i in outside], self._scenario, rng, base_z=top)
+            for i, X in zip(outside, again, strict=True):
+                self._plant.SetFreeBodyPose(self._plant_context, self._bodies[i], X)
+                self._plant.SetFreeBodySpatialVelocity(self._bodies[i], _zero_velocity(), self._plant_context)
+            self._simulator.AdvanceTo(self._context.get_time() + duration)
+            pours += 1
+        # Let anything still rolling come to rest, up to one more settle time.
+        deadline = self._context.get_time() + duration
+        while self.max_speed() > SETTLED_SPEED and self._context.get_time() < deadline:
+            self._simulator.AdvanceTo(self._context.get_time() + 0.1)
+        return self._poses(), pours, self._context.get_time()
+
+
+def _zero_velocity():
+    from pydrake.multibody.math import SpatialVelocity
+
+    return SpatialVelocity(np.zeros(3), np.zeros(3))

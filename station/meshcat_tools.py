@@ -1,0 +1,26 @@
+"""Headless Meshcat: start a server, record a run, save it as a self-contained replay page."""
+
+from pathlib import Path
+
+from pydrake.geometry import Meshcat, MeshcatParams, MeshcatVisualizer
+
+
+def start_meshcat(port: int | None = None) -> Meshcat:
+    """Starts Drake's Meshcat server on localhost (port 7000 or the next free one) and prints its URL."""
+    params = MeshcatParams()
+    params.host = "localhost"
+    if port is not None:
+        params.port = port
+    meshcat = Meshcat(params)
+    print(f"Meshcat is live at {meshcat.web_url()}", flush=True)
+    return meshcat
+
+
+def save_replay(meshcat: Meshcat, visualizer: MeshcatVisualizer, path: str | Path) -> Path:
+    """Publishes the visualizer's recording and writes the page (three.js and the scene inlined) to `path`."""
+    visualizer.StopRecording()
+    visualizer.PublishRecording()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(meshcat.StaticHtml())
+    return path

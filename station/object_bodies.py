@@ -1,0 +1,72 @@
+"""Puts `ObjectModel`s (library or user meshes) into a MultibodyPlant as free rigid bodies.
+
+Each object is its own model instance named after its slot in the scene (`obj00`, `obj01`, ...): visual and
+perception geometry from the watertight mesh, collision geometry from the convex pieces (Drake's point contact
+treats every `Convex` exactly), mass and inertia from the mesh. Perception labels follow Drake's default: every
+geometry renders with its body's index as label (`int(body.index())`), so `camera0.label_image` tells objects,
+robot links and the table apart; pixels showing nothing read `RenderLabel.kEmpty`.
+"""
+
+import numpy as np
+from pydrake.common import MemoryFile
+from pydrake.geometry import (
+    Convex,
+    GeometryInstance,
+    IllustrationProperties,
+    InMemoryMesh,
+    Mesh,
+    PerceptionProperties,
+    ProximityProperties,
+    Rgba,
+)
+from pydrake.math import RigidTransform
+from pydrake.multibody.plant import CoulombFriction, MultibodyPlant
+from pydrake.multibody.tree import RigidBody, RotationalInertia, SpatialInertia
+
+from station.objects import ObjectModel
+
+POINT_CONTACT_STIFFNESS = 2.0e4  # N/m, per contact point; soft enough to settle piles quickly, stiff enough to grasp
+HUNT_CROSSLEY_DISSIPATION = 10.0  # s/m
+
+# A palette of everyday colours (RGB); object i gets PALETTE[i % len].
+PALETTE = np.array([
+    [0.85, 0.20, 0.20], [0.20, 0.55, 0.85], [0.95, 0.75, 0.15], [0.25, 0.70, 0.35], [0.60, 0.35, 0.75],
+    [0.95, 0.50, 0.20], [0.15, 0.65, 0.65], [0.85, 0.45, 0.65], [0.55, 0.55, 0.25], [0.40, 0.40, 0.85],
+])
+
+
+def instance_name(index: int) -> str:
+    return f"obj{index:02d}"
+
+
+def _in_memory(obj_text: str, hint: str) -> InMemoryMesh:
+    return InMemoryMesh(mesh_file=MemoryFile(obj_text, ".obj", hint))
+
+
+def add_object(plant: MultibodyPlant, model: ObjectModel, index: int) -> RigidBody:
+    """Adds `model` as a free body (instance `instance_name(index)`, body "object") and returns the body."""
+    instance = plant.AddModelInstance(instance_name(index))
+    inertia = SpatialInertia.MakeFromCentralInertia(
+        model.mass, np.zeros(3), RotationalInertia(*np.diag(model.inertia),
+                                                   model.inertia[0, 1], model.inertia[0, 2], model.inertia[1, 2]))
+    body = plant.AddRigidBody("object", instance, inertia)
+    X_BG = RigidTransform()
+    hint = model.name.replace("/", "_")
+    visual = Mesh(_in_memory(model.obj_text_visual(), hint + ".obj"))
+    rgb = PALETTE[index % len(PALETTE)]
+    geometry = GeometryInstance(X_BG, visual, "visual")
+    illustration = IllustrationProperties()
+    illustration.AddProperty("phong", "diffuse", Rgba(*rgb, 1.0))
+    geometry.set_illustration_properties(illustration)
+    perception = PerceptionProperties()
+    perception.AddProperty("phong", "diffuse", Rgba(*rgb, 1.0))
+    geometry.set_perception_properties(perception)  # the plant adds ("label", "id") = body index
+    plant.RegisterVisualGeometry(body, geometry)
+    for i in range(len(model.convex_pieces)):
+        proximity = ProximityProperties()
+        proximity.AddProperty("material", "coulomb_friction", CoulombFriction(model.friction, model.friction))
+        proximity.AddProperty("material", "point_contact_stiffness", POINT_CONTACT_STIFFNESS)
+        proximity.AddProperty("material", "hunt_crossley_dissipation", HUNT_CROSSLEY_DISSIPATION)
+        shape = Convex(_in_memory(model.obj_text_of_piece(i), f"{hint}_piece{i}.obj"))
+        plant.RegisterCollisionGeometry(body, X_BG, shape, f"collision{i}", proximity)
+    return body

@@ -1,0 +1,277 @@
+"""The station's configuration: one `Scenario` dataclass, loaded from YAML with `yaml_load_typed`.
+
+Named scenarios live in `station/scenarios.yaml`; `load_scenario(name=..., file=..., text=...)` resolves a named
+scenario and applies YAML overrides on top (unknown keys are errors). Do not add
+`from __future__ import annotations` here: the YAML loader reads the real field types.
+"""
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.multibody.plant import MultibodyPlantConfig
+
+from station.depth_noise import DepthNoiseConfig
+
+# UR5e home: arm raised over the table, tool pointing down, out of the camera's view of the workspace.
+UR5E_HOME = [0.0, -1.9, 1.9, -1.571, -1.571, 0.0]
+
+OBJECT_SPLITS = ("seen", "similar", "novel")
+CLUTTER_MODES = ("cluttered", "arranged", "none")
+
+
+class ScenarioError(ValueError):
+    """A scenario field is missing, out of range or inconsistent; the message names the field."""
+
+
+def _check(condition: bool, message: str) -> None:
+    if not condition:
+        raise ScenarioError(message)
+
+
+def _check_vec(values: list[float], n: int, name: str) -> None:
+    _check(len(values) == n, f"{name} must have {n} entries, got {len(values)}")
+    _check(all(math.isfinite(v) for v in values), f"{name} must be finite, got {values}")
+
+
+@dataclass
+class CameraMount:
+    """Where the camera sits: its optical centre `position` (world, m) looking at `target` (world, m)."""
+
+    position: list[float] = field(default_factory=lambda: [0.98, 0.0, 0.62])
+    target: list[float] = field(default_factory=lambda: [0.5, 0.0, 0.0])
+
+    def __post_init__(self):
+        _check_vec(self.position, 3, "camera.mount.position")
+        _check_vec(self.target, 3, "camera.mount.target")
+        d = np.subtract(self.target, self.position)
+        _check(np.linalg.norm(d) > 1e-3, "camera.mount.target must differ from camera.mount.position")
+        _check(np.linalg.norm(np.cross(d, [0, 0, 1])) > 1e-6 * np.linalg.norm(d),
+               "camera.mount: the view direction must not be vertical (the image 'up' is undefined)")
+
+    def X_WC(self) -> RigidTransform:
+        """Pose of the camera optical frame C (x right, y down, z forward) in the world."""
+        z = np.subtract(self.target, self.position)
+        z = z / np.linalg.norm(z)
+        x = np.cross(z, [0.0, 0.0, 1.0])
+        x = x / np.linalg.norm(x)
+        y = np.cross(z, x)
+        return RigidTransform(RotationMatrix(np.column_stack([x, y, z])), np.asarray(self.position, float))
+
+
+@dataclass
+class CameraSpec:
+    """A RealSense D435i-like RGB-D camera.
+
+    Defaults are the D435i depth stream at 848 x 480 (about 88 x 58 degrees field of view). Colour, depth and
+    label images share these intrinsics (depth aligned to colour). `min_depth` / `max_depth` bound the valid
+    depth range; returns outside it, holes and shadows read 0 in `camera0.depth_image` (see `noise`).
+    """
+
+    name: str = "camera0"
+    width: int = 848
+    height: int = 480
+    focal_x: float = 430.0
+    focal_y: float = 430.0
+    # Principal point in pixels; negative means the image centre.
+    center_x: float = -1.0
+    center_y: float = -1.0
+    min_depth: float = 0.2
+    max_depth: float = 3.0
+    mount: CameraMount = field(default_factory=CameraMount)
+    noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
+
+    def __post_init__(self):
+        _check(self.name.isidentifier(), f"camera.name must be an identifier, got {self.name!r}")
+        _check(16 <= self.width <= 4096, f"camera.width must be in [16, 4096], got {self.width}")
+        _check(16 <= self.height <= 4096, f"camera.height must be in [16, 4096], got {self.height}")
+        _check(self.focal_x > 0 and self.focal_y > 0, "camera.focal_x and camera.focal_y must be > 0")
+        _check(0 < self.min_depth < self.max_depth, "camera: need 0 < min_depth < max_depth")
+
+    @property
+    def cx(self) -> float:
+        return self.width / 2.0 - 0.5 if self.center_x < 0 else self.center_x
+
+    @property
+    def cy(self) -> float:
+        return self.height / 2.0 - 0.5 if self.center_y < 0 else self.center_y
+
+    def intrinsics(self) -> np.ndarray:
+        """3x3 pinhole matrix K (pixels)."""
+        return np.array([[self.focal_x, 0.0, self.cx], [0.0, self.focal_y, self.cy], [0.0, 0.0, 1.0]])
+
+    def fov_degrees(self) -> tuple[float, float]:
+        return (math.degrees(2 * math.atan(self.width / 2 / self.focal_x)),
+                math.degrees(2 * math.atan(self.height / 2 / self.focal_y)))
+
+
+@dataclass
+class ObjectsConfig:
+    """Which objects go on the table.
+
+    Either `names` (explicit library names such as "novel/torus_02"), or `count` objects drawn (seeded) from the
+    library `split`, or the user's meshes in `mesh_dir` (a folder or a single OBJ/STL/PLY/GLB file; `count`
+    drawn from it, 0 = all of them).
+    """
+
+    split: str = "seen"
+    count: int = 8
+    names: list[str] = field(default_factory=list)
+    mesh_dir: str = ""
+    mesh_scale: float = 1.0
+    mesh_density: float = 500.0
+    mesh_friction: float = 0.8
+
+    def __post_init__(self):
+        _check(self.split in OBJECT_SPLITS, f"objects.split must be one of {OBJECT_SPLITS}, got {self.split!r}")
+        _check(0 <= self.count <= 40, f"objects.count must be in [0, 40], got {self.count}")
+        _check(self.mesh_scale > 0, f"objects.mesh_scale must be > 0, got {self.mesh_scale}")
+        _check(50 <= self.mesh_density <= 20000, f"objects.mesh_density must be in [50, 20000] kg/m^3, "
+               f"got {self.mesh_density}")
+        _check(0 < self.mesh_friction <= 2, f"objects.mesh_friction must be in (0, 2], got {self.mesh_friction}")
+        _check(not (self.names and self.mesh_dir), "objects: give either names or mesh_dir, not both")
+
+
+@dataclass
+class ClutterConfig:
+    """How the objects are laid out before the run starts.
+
+    `cluttered`: poured onto the table from a shaken box (the paper's Cluttered setting); `arranged`: everyday
+    stable poses without overlap (Random Arranged); `none`: poses come from `scene_file` only. Either way the
+    scene is settled in simulation and is deterministic for the scenario's seed. `scene_file` (a file written by
+    `save_scene`) skips generation and loads the saved settled scene.
+    """
+
+    mode: str = "cluttered"
+    center: list[float] = field(default_factory=lambda: [0.5, 0.0])
+    extent: list[float] = field(default_factory=lambda: [0.36, 0.42])
+    box_size: float = 0.22
+    drop_height: float = 0.05
+    settle_time: float = 1.5
+    scene_file: str = ""
+
+    def __post_init__(self):
+        _check(self.mode in CLUTTER_MODES, f"clutter.mode must be one of {CLUTTER_MODES}, got {self.mode!r}")
+        _check_vec(self.center, 2, "clutter.center")
+        _check_vec(self.extent, 2, "clutter.extent")
+        _check(all(0.05 <= e <= 1.0 for e in self.extent), "clutter.extent entries must be in [0.05, 1.0] m")
+        _check(0.05 <= self.box_size <= 0.5, f"clutter.box_size must be in [0.05, 0.5] m, got {self.box_size}")
+        _check(0.0 <= self.drop_height <= 0.5, "clutter.drop_height must be in [0, 0.5] m")
+        _check(0.1 <= self.settle_time <= 20.0, "clutter.settle_time must be in [0.1, 20] s")
+        _check(self.mode != "none" or bool(self.scene_file), "clutter.mode 'none' needs clutter.scene_file")
+
+
+@dataclass
+class RobotConfig:
+    """Initial state and low-level control of the UR5e and the 2F-85."""
+
+    q0: list[float] = field(default_factory=lambda: list(UR5E_HOME))
+    gripper_width0: float = 0.085
+    gripper_force0: float = 40.0
+    # Joint PD gains of the arm's position driver (N m / rad, N m s / rad), with gravity feed-forward.
+    arm_kp: list[float] = field(default_factory=lambda: [4000.0, 4000.0, 3000.0, 500.0, 500.0, 300.0])
+    arm_kd: list[float] = field(default_factory=lambda: [160.0, 160.0, 120.0, 20.0, 20.0, 12.0])
+
+    def __post_init__(self):
+        _check_vec(self.q0, 6, "robot.q0")
+        _check_vec(self.arm_kp, 6, "robot.arm_kp")
+        _check_vec(self.arm_kd, 6, "robot.arm_kd")
+        _check(0.0 <= self.gripper_width0 <= 0.085, "robot.gripper_width0 must be in [0, 0.085] m")
+        _check(20.0 <= self.gripper_force0 <= 235.0, "robot.gripper_force0 must be in [20, 235] N")
+        _check(all(k > 0 for k in self.arm_kp) and all(k >= 0 for k in self.arm_kd),
+               "robot.arm_kp must be > 0 and robot.arm_kd >= 0")
+
+
+def _default_plant_config() -> MultibodyPlantConfig:
+    # Point contact with SAP at 2 ms: about 4x faster than real time with 8 objects (NOTES.md); hydroelastic is
+    # 8x slower and buys nothing for rigid picking.
+    return MultibodyPlantConfig(time_step=0.002, discrete_contact_approximation="sap", contact_model="point",
+                                penetration_allowance=0.001)
+
+
+@dataclass
+class Scenario:
+    """Everything that defines one station: objects and clutter, camera, robot, physics and the seed."""
+
+    seed: int = 0
+    objects: ObjectsConfig = field(default_factory=ObjectsConfig)
+    clutter: ClutterConfig = field(default_factory=ClutterConfig)
+    camera: CameraSpec = field(default_factory=CameraSpec)
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    plant: MultibodyPlantConfig = field(default_factory=_default_plant_config)
+
+    def __post_init__(self):
+        _check(0 <= self.seed < 2**31, f"seed must be in [0, 2^31), got {self.seed}")
+        _check(self.plant.time_step > 0, "plant.time_step must be > 0 (the station needs a discrete plant)")
+        _check(self.plant.time_step <= 0.005, f"plant.time_step must be <= 0.005 s, got {self.plant.time_step}")
+
+
+def validate(config) -> None:
+    """Re-runs `__post_init__` checks through a config tree, innermost first.
+
+    `yaml_load_typed` fills fields after construction, so `__post_init__` alone never sees YAML values.
+    """
+    if not dataclasses.is_dataclass(config):
+        return
+    for f in dataclasses.fields(config):
+        validate(getattr(config, f.name))
+    try:
+        if hasattr(config, "validate"):
+            config.validate()
+        elif hasattr(config, "__post_init__"):
+            config.__post_init__()
+    except ScenarioError:
+        raise
+    except ValueError as e:
+        raise ScenarioError(str(e)) from e
+
+
+def scenarios_file() -> Path:
+    return Path(str(resources.files("station") / "scenarios.yaml"))
+
+
+def scenario_names(file: str | Path | None = None) -> list[str]:
+    import yaml  # PyYAML ships with pydrake's dependencies
+
+    data = yaml.safe_load(Path(file or scenarios_file()).read_text())
+    return [k for k in data if not k.startswith("_")]
+
+
+def load_scenario(name: str | None = None, file: str | Path | None = None, text: str | None = None) -> Scenario:
+    """Loads a Scenario: the named entry of `file` (default: the shipped scenarios.yaml), then `text`
+    (YAML overrides) on top. With neither name nor file, starts from the defaults."""
+    scenario = Scenario()
+    if name is not None or file is not None:
+        path = Path(file) if file is not None else scenarios_file()
+        if not path.is_file():
+            raise ScenarioError(f"scenario file not found: {path}")
+        if name is not None and name not in scenario_names(path):
+            raise ScenarioError(f"no scenario named {name!r} in {path}; available: {scenario_names(path)}")
+        try:
+            scenario = yaml_load_typed(schema=Scenario, filename=str(path), child_name=name, defaults=scenario)
+        except ScenarioError:
+            raise
+        except Exception as e:  # the loader's messages name the key; keep them
+            raise ScenarioError(f"bad scenario {name!r} in {path}: {e}") from e
+    if text:
+        try:
+            scenario = yaml_load_typed(schema=Scenario, data=text, defaults=scenario)
+        except ScenarioError:
+            raise
+        except Exception as e:
+            raise ScenarioError(f"bad scenario override {text!r}: {e}") from e
+    validate(scenario)
+    return scenario
+
+
+def dump_scenario(scenario: Scenario) -> str:
+    return yaml_dump_typed(scenario)
+
+
+def replace(scenario: Scenario, **changes) -> Scenario:
+    return dataclasses.replace(scenario, **changes)
