@@ -5,7 +5,8 @@ deterministic for the scenario's seed:
 
 - `cluttered`: the objects start inside a box of `clutter.box_size` held just above the table centre, stacked
   in layers with random orientations (the shaken box), and fall onto the table as the box is lifted away. Objects
-  that bounce out of the clutter region are poured again on top of the pile (up to `MAX_POURS` times).
+  that roll more than `KEEP_MARGIN` beyond the clutter region (or off the table) are poured again on top of the
+  pile (up to `MAX_POURS` pours in all).
 - `arranged`: each object takes its most natural resting pose (`ObjectModel.rest_rotations[0]`: bottles and mugs
   upright, boxes flat) with a random yaw, placed without overlap inside the region by rejection sampling.
 """
@@ -25,7 +26,9 @@ from station.objects import ObjectModel
 from station.scenario import Scenario, ScenarioError
 from station.scene import Scene, choose_objects
 
-MAX_POURS = 3
+MAX_POURS = 4
+# Objects may roll out of the pour region; those farther than this beyond it are poured again.
+KEEP_MARGIN = 0.12
 ARRANGE_GAP = 0.01  # m between footprints of arranged objects
 SETTLED_SPEED = 0.02  # m/s: an object moving slower than this counts as at rest
 
@@ -152,7 +155,7 @@ class _Settler:
 
     def _outside(self, poses: list[RigidTransform]) -> list[int]:
         c = self._scenario.clutter
-        half = np.asarray(c.extent) / 2.0 + 0.02
+        half = np.asarray(c.extent) / 2.0 + KEEP_MARGIN
         return [i for i, X in enumerate(poses)
                 if np.any(np.abs(X.translation()[:2] - np.asarray(c.center)) > half) or X.translation()[2] < 0]
 
@@ -160,7 +163,7 @@ class _Settler:
                ) -> tuple[list[RigidTransform], int, float]:
         for body, X in zip(self._bodies, poses, strict=True):
             self._plant.SetFreeBodyPose(self._plant_context, body, X)
-            self._plant.SetFreeBodySpatialVelocity(body, _zero_velocity(), self._plant_context)
+            self._plant.SetFreeBodySpatialVelocity(self._plant_context, body, _zero_velocity())
         duration = self._scenario.clutter.settle_time
         self._simulator.AdvanceTo(self._context.get_time() + duration)
         pours = 1
@@ -173,7 +176,7 @@ class _Settler:
             again = _box_poses([self._models[i] for i in outside], self._scenario, rng, base_z=top)
             for i, X in zip(outside, again, strict=True):
                 self._plant.SetFreeBodyPose(self._plant_context, self._bodies[i], X)
-                self._plant.SetFreeBodySpatialVelocity(self._bodies[i], _zero_velocity(), self._plant_context)
+                self._plant.SetFreeBodySpatialVelocity(self._plant_context, self._bodies[i], _zero_velocity())
             self._simulator.AdvanceTo(self._context.get_time() + duration)
             pours += 1
         # Let anything still rolling come to rest, up to one more settle time.

@@ -8,6 +8,7 @@ robot links and the table apart; pixels showing nothing read `RenderLabel.kEmpty
 """
 
 import numpy as np
+import trimesh
 from pydrake.common import MemoryFile
 from pydrake.geometry import (
     Convex,
@@ -25,7 +26,7 @@ from pydrake.multibody.tree import RigidBody, RotationalInertia, SpatialInertia
 
 from station.objects import ObjectModel
 
-POINT_CONTACT_STIFFNESS = 2.0e4  # N/m, per contact point; soft enough to settle piles quickly, stiff enough to grasp
+POINT_CONTACT_STIFFNESS = 1.0e5  # N/m per contact point, as the 2F-85 pads: stiff enough that 40 N squeezes < 1 mm
 HUNT_CROSSLEY_DISSIPATION = 10.0  # s/m
 
 # A palette of everyday colours (RGB); object i gets PALETTE[i % len].
@@ -37,6 +38,14 @@ PALETTE = np.array([
 
 def instance_name(index: int) -> str:
     return f"obj{index:02d}"
+
+
+def visual_obj_text(model: ObjectModel) -> str:
+    """OBJ text of the visual mesh with normals (the renderer needs them), split along sharp edges so that
+    boxes render flat-shaded and curved surfaces smooth."""
+    shaded = model.visual_mesh.smooth_shaded
+    return trimesh.exchange.obj.export_obj(shaded, include_normals=True, include_color=False,
+                                          include_texture=False, write_texture=False)
 
 
 def _in_memory(obj_text: str, hint: str) -> InMemoryMesh:
@@ -52,7 +61,7 @@ def add_object(plant: MultibodyPlant, model: ObjectModel, index: int) -> RigidBo
     body = plant.AddRigidBody("object", instance, inertia)
     X_BG = RigidTransform()
     hint = model.name.replace("/", "_")
-    visual = Mesh(_in_memory(model.obj_text_visual(), hint + ".obj"))
+    visual = Mesh(_in_memory(visual_obj_text(model), hint + ".obj"))
     rgb = PALETTE[index % len(PALETTE)]
     geometry = GeometryInstance(X_BG, visual, "visual")
     illustration = IllustrationProperties()

@@ -188,9 +188,10 @@ class RobotConfig:
 
 
 def _default_plant_config() -> MultibodyPlantConfig:
-    # Point contact with SAP at 2 ms: about 4x faster than real time with 8 objects (NOTES.md); hydroelastic is
-    # 8x slower and buys nothing for rigid picking.
-    return MultibodyPlantConfig(time_step=0.002, discrete_contact_approximation="sap", contact_model="point",
+    # Point contact at 2 ms (hydroelastic is about 8x slower, NOTES.md). The "similar" SAP approximation: in the
+    # grasp test, "sap"/"lagged" let a 5 cm cube sink 2.4 mm into the table and the pads 4 mm into the cube under
+    # 40 N; "similar" kept both under 1 mm.
+    return MultibodyPlantConfig(time_step=0.002, discrete_contact_approximation="similar", contact_model="point",
                                 penetration_allowance=0.001)
 
 

@@ -124,7 +124,7 @@ def make_station_with_parts(scenario: Scenario, meshcat: Meshcat | None = None, 
     q_finger = scenario.robot.gripper_width0 / 2.0
     plant.SetDefaultPositions(gripper, [q_finger, q_finger])
     for body, X_WO in zip(bodies, scene.poses(), strict=True):
-        plant.SetDefaultFreeBodyPose(body, X_WO)
+        plant.SetDefaultFloatingBaseBodyPose(body, X_WO)
 
     parts = StationParts(plant, scene_graph, arm, gripper, bodies, models)
     _add_arm_driver(builder, plant, arm, scenario)
@@ -176,6 +176,7 @@ def _add_arm_driver(builder: DiagramBuilder, plant: MultibodyPlant, arm: ModelIn
     gravity = builder.AddNamedSystem(
         "ur5e_gravity_feedforward",
         InverseDynamics(control_plant, InverseDynamics.InverseDynamicsMode.kGravityCompensation))
+    gravity.control_plant = control_plant  # InverseDynamics keeps a bare pointer: keep the plant alive with it
     builder.Connect(plant.get_state_output_port(arm), gravity.get_input_port_estimated_state())
     builder.Connect(gravity.get_output_port_generalized_force(), plant.get_actuation_input_port(arm))
     builder.ExportOutput(plant.get_state_output_port(arm), "ur5e.state_estimated")

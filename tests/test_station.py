@@ -15,7 +15,7 @@ from pydrake.systems.sensors import ImageDepth32F, ImageLabel16I, ImageRgba8U
 from pydrake.trajectories import PiecewisePolynomial
 
 from station import images
-from station.clutter import generate_scene
+from station.clutter import KEEP_MARGIN, generate_scene
 from station.scenario import Scenario, ScenarioError, load_scenario
 from station.scene import Scene, SceneObject, load_scene, save_scene, scene_for
 from station.station import make_station, make_station_with_parts
@@ -93,12 +93,13 @@ def test_gripper_holds_a_box_while_the_arm_lifts_20_cm(tmp_path):
                       translation=[0.5, 0.0, 0.025])
     scene = Scene(objects=[obj], settled=True)
     scenario = load_scenario("empty")
-    _, parts = make_station_with_parts(scenario, scene=scene)
+    ik_station, parts = make_station_with_parts(scenario, scene=scene)  # keep the diagram: it owns the plant
     q_home = np.asarray(scenario.robot.q0)
     # Pads centred on the cube: fingertips 1 cm above the table, grasp 3 cm deep.
     q_grasp = _solve_tcp_down(parts.plant, np.array([0.5, 0.0, 0.01]), q_home)
     q_lift = _solve_tcp_down(parts.plant, np.array([0.5, 0.0, 0.21]), q_grasp)
     scenario.robot.q0 = list(q_grasp)
+    del ik_station
 
     builder = DiagramBuilder()
     station, parts = make_station_with_parts(scenario, scene=scene)
@@ -148,24 +149,25 @@ def test_camera_sees_a_box_at_the_right_depth(tmp_path):
     mount = scenario.camera.mount
     h = 0.06
     box = _box_file(tmp_path, [0.08, 0.08, h])
-    target = np.array(mount.target)
-    scene = Scene(objects=[SceneObject(name="user/box", mesh_file=str(box), translation=[*target[:2], h / 2])],
+    target, p = np.array(mount.target), np.array(mount.position)
+    # The optical axis meets the plane z = h at distance `expected`; centre the box's top face there.
+    axis = (target - p) / np.linalg.norm(target - p)
+    expected = (h - p[2]) / axis[2]  # distance along the optical axis = the z-depth at the principal point
+    hit = p + expected * axis
+    scene = Scene(objects=[SceneObject(name="user/box", mesh_file=str(box), translation=[*hit[:2], h / 2])],
                   settled=True)
     station = make_station(scenario, scene=scene)
     context = _fixed_station_context(station)
     depth = images.depth_array(station.GetOutputPort("camera0.depth_image").Eval(context))
-    # The optical axis passes through the target; it meets the box's top face at height h.
-    p = np.array(mount.position)
-    axis = (target - p) / np.linalg.norm(target - p)
-    expected = (h - p[2]) / axis[2]  # distance along the optical axis = the z-depth at the principal point
     cx, cy = scenario.camera.cx, scenario.camera.cy
-    centre = depth[int(round(cy)) - 1:int(round(cy)) + 2, int(round(cx)) - 1:int(round(cx)) + 2]
-    np.testing.assert_allclose(centre, expected, atol=2e-3)
+    # Pixel centres at cy -+ 0.5 straddle the axis; their mean is the depth on it.
+    centre = depth[int(cy):int(cy) + 2, int(cx) - 2:int(cx) + 3].mean()
+    assert centre == pytest.approx(expected, abs=1e-3)
     # Without the box, the same pixel sees the table at the target.
     empty_station = make_station(scenario, scene=EMPTY)
     table = images.depth_array(empty_station.GetOutputPort("camera0.depth_image").Eval(
         _fixed_station_context(empty_station)))
-    assert table[int(round(cy)), int(round(cx))] == pytest.approx(np.linalg.norm(target - p), abs=2e-3)
+    assert table[int(cy):int(cy) + 2, int(cx)].mean() == pytest.approx(np.linalg.norm(target - p), abs=1e-3)
 
 
 def test_noisy_depth_marks_invalid_returns_with_zero():
@@ -199,7 +201,7 @@ def _check_on_table(scenario, scene):
     station, parts = make_station_with_parts(scenario, scene=scene)
     context = _fixed_station_context(station)
     plant_context = parts.plant.GetMyContextFromRoot(context)
-    c, half = np.asarray(scenario.clutter.center), np.asarray(scenario.clutter.extent) / 2 + 0.03
+    c, half = np.asarray(scenario.clutter.center), np.asarray(scenario.clutter.extent) / 2 + KEEP_MARGIN + 0.02
     for body, model in zip(parts.object_bodies, parts.object_models, strict=True):
         X = parts.plant.EvalBodyPoseInWorld(plant_context, body)
         lowest = (X.rotation().matrix() @ model.visual_mesh.vertices.T).T[:, 2].min() + X.translation()[2]

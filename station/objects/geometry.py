@@ -226,14 +226,14 @@ def limit_vertices(points: np.ndarray, max_vertices: int = MAX_PIECE_VERTICES, k
 
 
 def manifold_of_points(points: np.ndarray) -> manifold3d.Manifold:
-    return manifold3d.Manifold.hull_points(np.ascontiguousarray(points, dtype=np.float64))
+    return manifold3d.Manifold.hull_points(np.array(points, dtype=np.float64, order="C"))
 
 
 def manifold_of_mesh(mesh: trimesh.Trimesh) -> manifold3d.Manifold:
     m = manifold3d.Manifold(
         manifold3d.Mesh64(
-            vert_properties=np.ascontiguousarray(mesh.vertices, dtype=np.float64),
-            tri_verts=np.ascontiguousarray(mesh.faces, dtype=np.uint64),
+            vert_properties=np.array(mesh.vertices, dtype=np.float64, order="C"),  # writable copy
+            tri_verts=np.array(mesh.faces, dtype=np.uint64, order="C"),
         )
     )
     if m.status() != manifold3d.Error.NoError:
@@ -312,23 +312,35 @@ def support_margin(vertices_O: np.ndarray, R_WO: np.ndarray, com_O: Sequence[flo
 
 
 def stable_rest_rotations(
-    mesh_O: trimesh.Trimesh, max_poses: int = 4, min_probability: float = 0.02, seed: int = 0
+    mesh_O: trimesh.Trimesh,
+    max_poses: int = 4,
+    min_probability: float = 0.02,
+    min_margin: float = 0.002,
+    seed: int = 0,
+    max_hull_vertices: int = 256,
 ) -> list[np.ndarray]:
-    """Statically stable resting rotations R_WO of a body (COM at the origin of O) on a flat table, most probable
-    first, from trimesh's quasi-static drop probabilities on the convex hull. Poses that are yaw-rotations of one
-    another are merged."""
+    """Stable resting rotations R_WO of a body (centre of mass at the origin of O) on a flat table, most probable
+    first, from trimesh's quasi-static drop probabilities on the convex hull (seeded, so deterministic).
+
+    Kept: poses of probability >= ``min_probability`` whose centre of mass lies at least ``min_margin`` (m) inside
+    the support polygon (precarious poses are dropped); poses that differ only by a yaw are merged. When no pose
+    passes, the most probable one is returned alone. Hulls of more than ``max_hull_vertices`` vertices are thinned
+    first (trimesh's toppling graph is slow on big hulls).
+    """
     hull = mesh_O.convex_hull
+    if len(hull.vertices) > max_hull_vertices:
+        hull = hull_mesh(limit_vertices(hull.vertices, max_hull_vertices))
     transforms, probs = trimesh.poses.compute_stable_poses(hull, center_mass=np.zeros(3), seed=seed)
     out: list[np.ndarray] = []
     downs: list[np.ndarray] = []
     for T, prob in zip(transforms, probs, strict=True):
-        if prob < min_probability and out:
+        if prob < min_probability:
             continue
         R = np.asarray(T, dtype=float)[:3, :3]
         down_O = R.T @ np.array([0.0, 0.0, -1.0])
         if any(np.dot(down_O, d) > 1.0 - 1e-6 for d in downs):
             continue
-        if support_margin(hull.vertices, R, contact_tol=1e-5) <= 0.0:
+        if support_margin(hull.vertices, R, contact_tol=1e-5) < min_margin:
             continue
         out.append(R)
         downs.append(down_O)

@@ -408,7 +408,7 @@ FAMILIES: dict[str, Family] = {
         ),
         _family(
             mug,
-            outer_radius=(0.035, 0.044),
+            outer_radius=(0.032, 0.039),
             height=(0.07, 0.1),
             wall=(0.0045, 0.006),
             base=(0.006, 0.01),

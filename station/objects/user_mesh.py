@@ -155,10 +155,9 @@ def _load_cached(
     mesh.apply_translation(-com)
     key = _cache_key(data, scale, decomposition)
     try:
-        pieces = _cached_decomposition(mesh, key, Path(cache_dir), decomposition, origin_shift=com)
+        pieces, rests = _cached_collision_data(mesh, key, Path(cache_dir), decomposition, origin_shift=com)
     except Exception as exc:  # CoACD failures come in many types
         raise MeshLoadError(f"{path}: convex decomposition failed ({type(exc).__name__}: {exc})") from exc
-    rests = stable_rest_rotations(mesh, max_poses=4, seed=0)
     return build_object_model(
         name=name or f"user/{path.stem}",
         family="user",
@@ -196,8 +195,8 @@ def read_closed_mesh(path: str | os.PathLike, scale: float = 1.0, data: bytes | 
         raise MeshLoadError(f"{path}: cannot read it as a {ext[1:].upper()} file ({type(exc).__name__}: {exc})") from exc
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise MeshLoadError(
-            f"{path}: no triangle faces could be read (the file is broken, not a {ext[1:].upper()} mesh, "
-            "or holds only points/lines)"
+            f"{path}: no triangle faces could be read (the file is broken, is not a valid "
+            f"{ext[1:].upper()} mesh, or holds only points or lines)"
         )
     n_faces = len(loaded.faces)
     if n_faces > MAX_FACES:
@@ -258,41 +257,54 @@ def _cache_key(data: bytes, scale: float, decomposition: DecompositionParams) ->
     return h.hexdigest()
 
 
-def _cached_decomposition(
+def _cached_collision_data(
     mesh_O: trimesh.Trimesh, key: str, cache_dir: Path, params: DecompositionParams, origin_shift: np.ndarray
-) -> list[np.ndarray]:
-    """Convex pieces in O. The cache stores them in the scaled file frame (O + origin_shift)."""
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Convex pieces in O and rest rotations R_WO, from the cache or computed (and then cached). The cache stores
+    the pieces in the scaled file frame (O + origin_shift)."""
     file = cache_dir / f"{key}.npz"
-    pieces = _read_cache(file)
-    if pieces is None:
-        pieces = decompose(mesh_O, params)
-        _write_cache(file, [q + origin_shift for q in pieces])
-        return pieces
-    return [q - origin_shift for q in pieces]
+    cached = _read_cache(file)
+    if cached is not None:
+        pieces, rests = cached
+        return [q - origin_shift for q in pieces], rests
+    pieces = decompose(mesh_O, params)
+    rests = stable_rest_rotations(mesh_O, max_poses=4, seed=0)
+    _write_cache(file, [q + origin_shift for q in pieces], rests)
+    return pieces, rests
 
 
-def _read_cache(file: Path) -> list[np.ndarray] | None:
+def _read_cache(file: Path) -> tuple[list[np.ndarray], list[np.ndarray]] | None:
     if not file.is_file():
         return None
     try:
         with np.load(file, allow_pickle=False) as z:
-            vertices, counts = np.asarray(z["vertices"], np.float64), np.asarray(z["counts"], np.int64)
-        if vertices.ndim != 2 or vertices.shape[1] != 3 or counts.sum() != len(vertices) or np.any(counts < 4):
+            vertices = np.asarray(z["vertices"], np.float64)
+            counts = np.asarray(z["counts"], np.int64)
+            rests = np.asarray(z["rest_rotations"], np.float64)
+        if (vertices.ndim != 2 or vertices.shape[1] != 3 or counts.sum() != len(vertices) or np.any(counts < 4)
+                or rests.ndim != 3 or rests.shape[1:] != (3, 3) or len(rests) == 0):
             return None
-        return np.split(vertices, np.cumsum(counts)[:-1])
-    except (OSError, ValueError, KeyError):
+        return np.split(vertices, np.cumsum(counts)[:-1]), list(rests)
+    except (OSError, ValueError, KeyError, EOFError):
         return None  # unreadable cache entry: recompute and overwrite it
 
 
-def _write_cache(file: Path, pieces: list[np.ndarray]) -> None:
+def _write_cache(file: Path, pieces: list[np.ndarray], rests: list[np.ndarray]) -> None:
     try:
         file.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=file.parent, suffix=".npz.tmp")
         with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, vertices=np.vstack(pieces), counts=np.array([len(q) for q in pieces]))
+            np.savez_compressed(f, vertices=np.vstack(pieces), counts=np.array([len(q) for q in pieces]),
+                                rest_rotations=np.stack(rests))
+        os.chmod(tmp, 0o644)
         os.replace(tmp, file)
     except OSError:
-        pass  # a read-only cache location only costs time
+        pass  # an unwritable cache location only costs time
+
+
+def clear_memory_cache() -> None:
+    """Forget the in-process memo of loaded user meshes (the on-disk convex cache is kept)."""
+    _load_cached.cache_clear()
 
 
 def decompose(mesh: trimesh.Trimesh, params: DecompositionParams | None = None) -> list[np.ndarray]:
