@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 DEB_PACKAGES := libegl1 libgl1 libgomp1 libusb-1.0-0 chromium chromium-driver
 STAMP := $(VENV)/.installed
 OUT ?= runs/station_demo
-export DRAKE_ALLOW_NETWORK ?= none
+export DRAKE_ALLOW_NETWORK ?= meshcat
 
 .PHONY: setup demo test lint clean system-packages
 

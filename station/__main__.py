@@ -21,17 +21,17 @@ from pydrake.systems.primitives import ConstantVectorSource, TrajectorySource
 from pydrake.trajectories import PiecewisePolynomial
 
 from station import images
+from station.kinematics import solve_tool_pose
 from station.meshcat_tools import save_replay, start_meshcat
 from station.scenario import Scenario, dump_scenario, load_scenario
 from station.scene import save_scene, scene_for
 from station.station import make_station_with_parts
 
-# Arm waypoints (rad): home, over the clutter, down toward it, over the bin, home. Joint order as ur5e.JOINT_NAMES.
-DEMO_WAYPOINTS = {
-    "home": None,  # the scenario's robot.q0
-    "above_clutter": [np.pi, -1.75, 1.85, -1.67, -1.571, 0.0],
-    "low_over_clutter": [np.pi, -1.45, 1.95, -2.07, -1.571, 0.0],
-    "over_bin": [-2.2, -1.6, 1.7, -1.67, -1.571, 0.0],
+# Tool positions (world, m; tool pointing down) the demo moves through after exercising the gripper.
+DEMO_TOOL_POSITIONS = {
+    "above_clutter": [0.5, 0.0, 0.30],
+    "low_over_clutter": [0.5, 0.0, 0.16],
+    "over_bin": [0.0, -0.48, 0.30],
 }
 
 
@@ -43,9 +43,12 @@ def _git_revision() -> str:
         return "unknown"
 
 
-def _arm_trajectory(q0: np.ndarray) -> tuple[PiecewisePolynomial, PiecewisePolynomial]:
-    """Arm waypoints and gripper widths over time (first-order hold; the driver smooths the rest)."""
-    wp = {k: (q0 if v is None else np.asarray(v)) for k, v in DEMO_WAYPOINTS.items()}
+def _arm_trajectory(plant, q0: np.ndarray) -> tuple[PiecewisePolynomial, PiecewisePolynomial]:
+    """Arm waypoints and gripper widths over time (first-order hold between waypoints)."""
+    wp = {"home": q0}
+    q_guess = q0
+    for name, p_WT in DEMO_TOOL_POSITIONS.items():
+        wp[name] = q_guess = solve_tool_pose(plant, np.asarray(p_WT), q_guess)
     # time, arm configuration, gripper width
     script = [(0.0, wp["home"], 0.085), (0.6, wp["home"], 0.085), (1.4, wp["home"], 0.0), (2.2, wp["home"], 0.085),
               (3.7, wp["above_clutter"], 0.085), (4.7, wp["low_over_clutter"], 0.085),
@@ -70,7 +73,7 @@ def run(scenario: Scenario, out_dir: Path, use_meshcat: bool = True) -> dict:
     builder = DiagramBuilder()
     station, parts = make_station_with_parts(scenario, meshcat=meshcat, scene=scene)
     builder.AddNamedSystem("station", station)
-    arm_traj, width_traj = _arm_trajectory(np.asarray(scenario.robot.q0))
+    arm_traj, width_traj = _arm_trajectory(parts.plant, np.asarray(scenario.robot.q0))
     arm_source = builder.AddNamedSystem("arm_script", TrajectorySource(arm_traj))
     width_source = builder.AddNamedSystem("gripper_script", TrajectorySource(width_traj))
     force = builder.AddNamedSystem("gripper_force", ConstantVectorSource([scenario.robot.gripper_force0]))

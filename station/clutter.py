@@ -75,21 +75,30 @@ def _random_rotation(rng: np.random.Generator) -> RotationMatrix:
 
 def _box_poses(models: list[ObjectModel], scenario: Scenario, rng: np.random.Generator,
                base_z: float | None = None) -> list[RigidTransform]:
-    """Objects stacked in layers inside the box above the table centre, random orientations, no overlap."""
+    """Objects packed inside the box above the table centre, random orientations, no overlap.
+
+    Each object (in random order) drops, as its bounding sphere, onto the ones already in the box at the lowest
+    of several random spots of the box's footprint: a compact heap like a box of objects about to be tipped out.
+    """
     c = scenario.clutter
-    radii = np.array([m.bounding_radius for m in models])
-    cell = 2.0 * radii.max() + 0.005
-    per_row = max(1, int(c.box_size // cell))
-    z = (c.drop_height if base_z is None else base_z) + radii.max()
-    order = rng.permutation(len(models))
-    slots = {}
-    for k, i in enumerate(order):
-        layer, pos = divmod(k, per_row * per_row)
-        row, col = divmod(pos, per_row)
-        offset = (np.array([row, col]) - (per_row - 1) / 2.0) * cell
-        jitter = rng.uniform(-0.25, 0.25, 2) * max(cell - 2 * radii[i], 0.0)
-        xy = np.asarray(c.center) + offset + jitter
-        slots[i] = RigidTransform(_random_rotation(rng), [xy[0], xy[1], z + layer * cell])
+    floor = c.drop_height if base_z is None else base_z
+    half = c.box_size / 2.0
+    placed: list[tuple[np.ndarray, float]] = []  # sphere centres and radii
+    slots: dict[int, RigidTransform] = {}
+    for i in rng.permutation(len(models)):
+        r = models[i].bounding_radius
+        span = max(half - r, 0.0)
+        best = None
+        for xy in np.asarray(c.center) + rng.uniform(-span, span, size=(12, 2)):
+            z = floor + r
+            for p, q in placed:
+                d2 = float(np.sum((xy - p[:2]) ** 2))
+                if d2 < (r + q) ** 2:
+                    z = max(z, p[2] + np.sqrt((r + q) ** 2 - d2) + 1e-3)
+            if best is None or z < best[2]:
+                best = np.array([xy[0], xy[1], z])
+        placed.append((best, r))
+        slots[i] = RigidTransform(_random_rotation(rng), best)
     return [slots[i] for i in range(len(models))]
 
 

@@ -2,6 +2,8 @@
 
 from pathlib import Path
 
+import numpy as np
+
 from pydrake.geometry import Meshcat, MeshcatParams, MeshcatVisualizer
 
 
@@ -12,8 +14,14 @@ def start_meshcat(port: int | None = None) -> Meshcat:
     if port is not None:
         params.port = port
     meshcat = Meshcat(params)
+    frame_work_cell(meshcat)
     print(f"Meshcat is live at {meshcat.web_url()}", flush=True)
     return meshcat
+
+
+def frame_work_cell(meshcat: Meshcat) -> None:
+    """Points Meshcat's camera at the table from the front-right, the robot and the clutter in view."""
+    meshcat.SetCameraPose(np.array([1.45, 0.95, 0.85]), np.array([0.3, -0.1, 0.05]))
 
 
 def save_replay(meshcat: Meshcat, visualizer: MeshcatVisualizer, path: str | Path) -> Path:

@@ -1,4 +1,4 @@
 import os
 
-# No downloads at test time: a stray package://drake_models/... fails loudly instead of fetching.
-os.environ.setdefault("DRAKE_ALLOW_NETWORK", "none")
+# No downloads at test time (Meshcat on localhost stays allowed): a stray package://drake_models/... fails loudly.
+os.environ.setdefault("DRAKE_ALLOW_NETWORK", "meshcat")

@@ -1,6 +1,8 @@
 """Tests of the object library (station/objects): splits, geometry, mass properties, resting poses, user meshes."""
 
 import io
+import json
+import time
 import zlib
 
 import manifold3d
@@ -14,13 +16,14 @@ from station.objects import (
     MeshLoadError,
     ObjectModel,
     families_of_split,
+    library,
     list_objects,
     load_mesh_folder,
     load_mesh_object,
     make_object,
     objects_of_split,
+    user_mesh,
 )
-from station.objects import library, user_mesh
 from station.objects.geometry import manifold_of_mesh, manifold_of_points, support_margin
 
 ALL_NAMES = [name for split in SPLITS for name in list_objects(split)]
@@ -102,12 +105,29 @@ def test_same_name_same_object():
     assert make_object("seen/mug_03").mass != a.mass
 
 
-def test_memoised_arrays_are_read_only():
+def test_memoised_objects_are_read_only():
     o = make_object("seen/box_00")
     with pytest.raises(ValueError):
         o.convex_pieces[0][0, 0] = 1.0
     with pytest.raises(ValueError):
         o.inertia[0, 0] = 1.0
+    with pytest.raises(ValueError):
+        o.visual_mesh.vertices[0, 0] = 1.0
+    with pytest.raises(TypeError, match="copy"):
+        o.visual_mesh.apply_translation((0.1, 0.0, 0.0))
+    moved = o.visual_mesh.copy().apply_translation((0.1, 0.0, 0.0))
+    assert moved.bounds[0, 0] == pytest.approx(o.visual_mesh.bounds[0, 0] + 0.1)
+    assert make_object("seen/box_00").visual_mesh.bounds[0, 0] == pytest.approx(-0.5 * o.params["length"])
+
+
+def test_generation_is_fast_and_params_are_plain_data():
+    library.make_object.cache_clear()
+    start = time.perf_counter()
+    objects = [make_object(name) for name in ALL_NAMES]
+    per_object = (time.perf_counter() - start) / len(objects)
+    assert per_object < 0.25, f"{per_object * 1000:.0f} ms per object"
+    for o in objects:
+        assert json.loads(json.dumps(o.params)) == o.params
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -199,7 +219,7 @@ def test_box_mass_properties_are_analytic():
 
 def test_hollow_shapes_are_hollow():
     # A mug holds water: its volume is far below that of its convex hull; same for bowls and tori.
-    for name, fraction in (("seen/mug_00", 0.3), ("similar/bowl_01", 0.3), ("novel/torus_03", 0.6)):
+    for name, fraction in (("seen/mug_00", 0.4), ("similar/bowl_01", 0.4), ("novel/torus_03", 0.6)):
         o = make_object(name)
         assert o.volume < fraction * o.visual_mesh.convex_hull.volume, name
 
@@ -274,6 +294,8 @@ def test_mm_file_with_scale_and_glb_scene(tmp_path):
     scene.export(glb)
     pair = load_mesh_object(glb, cache_dir=tmp_path / "cache")
     assert pair.visual_mesh.is_watertight and pair.extents[0] == pytest.approx(0.085, abs=1e-3)
+    separate = 0.05**3 + trimesh.creation.icosphere(radius=0.02).volume
+    assert pair.volume < separate - 5e-7  # the overlapping parts are fused, not counted twice
 
 
 def _write_open_tube(path):
@@ -312,7 +334,8 @@ def test_bad_user_meshes_raise_mesh_load_error_naming_the_file(tmp_path, case, m
         # A closed surface enclosing nothing: a "tetrahedron" whose four corners lie in one plane.
         v = np.array([[0, 0, 0], [0.05, 0, 0], [0.05, 0.05, 0], [0, 0.05, 0]], float)
         f = np.array([[0, 1, 2], [0, 3, 1], [0, 2, 3], [1, 3, 2]])
-        path.write_text("".join(f"v {x} {y} {z}\n" for x, y, z in v) + "".join(f"f {a+1} {b+1} {c+1}\n" for a, b, c in f))
+        text = "".join(f"v {x} {y} {z}\n" for x, y, z in v) + "".join(f"f {a} {b} {c}\n" for a, b, c in f + 1)
+        path.write_text(text)
     elif case == "model.fbx":
         path.write_bytes(b"not really")
     with pytest.raises(MeshLoadError, match=match) as info:

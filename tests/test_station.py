@@ -4,10 +4,8 @@ import numpy as np
 import pytest
 import trimesh
 from pydrake.geometry import QueryObject
-from pydrake.math import RigidTransform, RotationMatrix
-from pydrake.multibody.inverse_kinematics import InverseKinematics
+from pydrake.math import RigidTransform
 from pydrake.multibody.plant import ContactResults
-from pydrake.solvers import Solve
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, PortDataType
 from pydrake.systems.primitives import ConstantVectorSource, TrajectorySource
@@ -16,6 +14,7 @@ from pydrake.trajectories import PiecewisePolynomial
 
 from station import images
 from station.clutter import KEEP_MARGIN, generate_scene
+from station.kinematics import solve_tool_pose
 from station.scenario import Scenario, ScenarioError, load_scenario
 from station.scene import Scene, SceneObject, load_scene, save_scene, scene_for
 from station.station import make_station, make_station_with_parts
@@ -66,23 +65,7 @@ def _box_file(tmp_path, size):
 
 def _solve_tcp_down(plant, p_WT, q_guess):
     """Arm configuration putting the tool frame at p_WT, approach pointing down, jaw along world y."""
-    plant_context = plant.CreateDefaultContext()
-    ik = InverseKinematics(plant, plant_context)
-    tcp = plant.GetFrameByName("tcp")
-    ik.AddPositionConstraint(tcp, [0, 0, 0], plant.world_frame(), p_WT - 1e-4, p_WT + 1e-4)
-    R_WT = RotationMatrix(np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]]))  # z down, y along -world y
-    ik.AddOrientationConstraint(plant.world_frame(), R_WT, tcp, RotationMatrix(), 1e-3)
-    q = ik.q()
-    prog = ik.get_mutable_prog()
-    full_guess = plant.GetPositions(plant_context).copy()
-    arm_index = [plant.GetJointByName(n).position_start() for n in
-                 ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint",
-                  "wrist_3_joint")]
-    full_guess[arm_index] = q_guess
-    prog.AddQuadraticErrorCost(np.eye(len(q)), full_guess, q)
-    result = Solve(prog, full_guess)
-    assert result.is_success()
-    return result.GetSolution(q)[arm_index]
+    return solve_tool_pose(plant, p_WT, q_guess)
 
 
 @pytest.mark.slow

@@ -118,7 +118,7 @@ def object_seed(name: str) -> int:
     return zlib.crc32(name.encode("utf-8"))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def make_object(name: str) -> ObjectModel:
     """The library object called ``name`` (deterministic from the name alone, memoised; treat it as read-only).
 

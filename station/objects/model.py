@@ -18,6 +18,40 @@ from station.objects.geometry import hull_mesh, obj_text
 OBJECT_SPLITS = ("seen", "similar", "novel", "user")
 
 
+class SharedMesh(trimesh.Trimesh):
+    """A Trimesh that refuses in-place changes of its geometry: library objects are memoised and shared, so editing
+    one would silently change it for every user. ``copy()`` returns an ordinary, editable ``trimesh.Trimesh``."""
+
+    def _refuse(self, what: str):
+        raise TypeError(f"this object's visual mesh is shared (memoised); call .copy() before {what}")
+
+    def apply_transform(self, matrix):
+        self._refuse("transforming it")
+
+    @property
+    def vertices(self):
+        return trimesh.Trimesh.vertices.fget(self)
+
+    @vertices.setter
+    def vertices(self, values):
+        self._refuse("setting its vertices")
+
+    @property
+    def faces(self):
+        return trimesh.Trimesh.faces.fget(self)
+
+    @faces.setter
+    def faces(self, values):
+        self._refuse("setting its faces")
+
+
+def _share(mesh: trimesh.Trimesh) -> SharedMesh:
+    mesh.vertices.setflags(write=False)
+    mesh.faces.setflags(write=False)
+    mesh.__class__ = SharedMesh
+    return mesh
+
+
 def _frozen(a: np.ndarray) -> np.ndarray:
     a = np.array(a, dtype=np.float64)
     a.setflags(write=False)
@@ -28,8 +62,8 @@ def _frozen(a: np.ndarray) -> np.ndarray:
 class ObjectModel:
     """A rigid object for the station.
 
-    Instances returned by the library are memoised and shared: treat every field as read-only (the numpy arrays are
-    flagged read-only; copy ``visual_mesh`` before transforming it).
+    Instances returned by the library are memoised and shared, so they are read-only: the numpy arrays are flagged
+    read-only and ``visual_mesh`` (a `SharedMesh`) refuses in-place transforms; ``visual_mesh.copy()`` is editable.
 
     Attributes:
         name: unique name, "<split>/<family>_<index>" for the library, "user/<file stem>" for user meshes.
@@ -166,8 +200,7 @@ def build_object_model(
     props = trimesh.triangles.mass_properties(mesh.triangles, density=float(density), center_mass=np.zeros(3))
     inertia = np.asarray(props.inertia, dtype=float)
     inertia = 0.5 * (inertia + inertia.T)
-    mesh.vertices.setflags(write=False)
-    mesh.faces.setflags(write=False)
+    mesh = _share(mesh)
     pieces = tuple(_frozen(np.asarray(q, dtype=float) - com) for q in convex_pieces)
     full_params = dict(params)
     full_params["density"] = float(density)

@@ -7,9 +7,10 @@ Every problem with a file raises `MeshLoadError` (a ValueError) whose message na
 missing file, unsupported extension, unreadable file, no faces, a surface that is not closed even after repair,
 non-positive volume, too large (with a hint to use ``scale``) or too small.
 
-Collision geometry is a CoACD convex decomposition (each hull thinned to at most 64 vertices), cached on disk as a
-small .npz keyed by the SHA-256 of the file's bytes, the scale and the decomposition parameters, in ``cache_dir``,
-else ``$STATION_CACHE_DIR/convex``, else ``~/.cache/flexlog-station/convex``.
+Collision geometry is a CoACD convex decomposition (each hull thinned to at most 64 vertices; a nearly convex mesh
+is its own hull). It is cached on disk, with the stable resting poses, as a small .npz keyed by the SHA-256 of the
+file's bytes, the scale and the decomposition parameters, in ``cache_dir``, else ``$STATION_CACHE_DIR/convex``,
+else ``~/.cache/flexlog-station/convex``; a second load of the same file does not run CoACD.
 """
 
 import dataclasses
@@ -21,10 +22,18 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+import manifold3d
 import numpy as np
 import trimesh
 
-from station.objects.geometry import MAX_PIECE_VERTICES, GeometryError, limit_vertices, stable_rest_rotations
+from station.objects.geometry import (
+    MAX_PIECE_VERTICES,
+    GeometryError,
+    limit_vertices,
+    manifold_of_mesh,
+    stable_rest_rotations,
+    trimesh_of_manifold,
+)
 from station.objects.model import ObjectModel, build_object_model
 
 SUPPORTED_EXTENSIONS = (".obj", ".stl", ".ply", ".glb")
@@ -192,7 +201,8 @@ def read_closed_mesh(path: str | os.PathLike, scale: float = 1.0, data: bytes | 
     try:
         loaded = trimesh.load(str(path), file_type=ext[1:], force="mesh", process=False)
     except Exception as exc:  # trimesh raises many types for broken files
-        raise MeshLoadError(f"{path}: cannot read it as a {ext[1:].upper()} file ({type(exc).__name__}: {exc})") from exc
+        kind = ext[1:].upper()
+        raise MeshLoadError(f"{path}: cannot read it as a {kind} file ({type(exc).__name__}: {exc})") from exc
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise MeshLoadError(
             f"{path}: no triangle faces could be read (the file is broken, is not a valid "
@@ -215,7 +225,8 @@ def read_closed_mesh(path: str | os.PathLike, scale: float = 1.0, data: bytes | 
             f"{path}: mesh is tiny: {extents.max() * 1000:.3g} mm across after scale={scale:g} "
             f"(at least {MIN_EXTENT * 1000:g} mm); if the file is in another unit use the `scale` option"
         )
-    _repair(mesh)
+    with np.errstate(invalid="ignore", divide="ignore"):  # a flat mesh has zero volume: caught below
+        mesh = _repair(mesh)
     if not mesh.is_watertight:
         n_open = _count_bad_edges(mesh)
         raise MeshLoadError(
@@ -228,7 +239,10 @@ def read_closed_mesh(path: str | os.PathLike, scale: float = 1.0, data: bytes | 
     return mesh
 
 
-def _repair(mesh: trimesh.Trimesh) -> None:
+def _repair(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """Merge duplicate vertices, drop degenerate and repeated faces, fill small holes, orient faces outwards; then,
+    if the mesh consists of several closed parts (a GLB scene, a multi-object OBJ), fuse overlapping parts with a
+    boolean union so that their shared volume is not counted twice."""
     mesh.merge_vertices()
     mesh.update_faces(mesh.nondegenerate_faces())
     mesh.update_faces(mesh.unique_faces())
@@ -238,6 +252,15 @@ def _repair(mesh: trimesh.Trimesh) -> None:
     trimesh.repair.fix_normals(mesh)
     if mesh.is_watertight and mesh.volume < 0:
         mesh.invert()
+    if mesh.is_watertight and mesh.body_count > 1:
+        try:
+            parts = [manifold_of_mesh(p) for p in mesh.split(only_watertight=False)]
+            fused = trimesh_of_manifold(manifold3d.Manifold.batch_boolean(parts, manifold3d.OpType.Add))
+            if fused.is_watertight and fused.volume > 0:
+                return fused
+        except GeometryError:
+            pass  # keep the parts as they are
+    return mesh
 
 
 def _count_bad_edges(mesh: trimesh.Trimesh) -> int:
