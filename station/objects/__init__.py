@@ -14,7 +14,7 @@ from station.objects.library import (
     make_object,
     objects_of_split,
 )
-from station.objects.model import OBJECT_SPLITS, ObjectModel, build_object_model
+from station.objects.model import MODEL_SPLITS, ObjectModel, build_object_model
 from station.objects.user_mesh import (
     SUPPORTED_EXTENSIONS,
     MeshLoadError,
@@ -24,7 +24,7 @@ from station.objects.user_mesh import (
 )
 
 __all__ = [
-    "OBJECT_SPLITS",
+    "MODEL_SPLITS",
     "SPLITS",
     "SUPPORTED_EXTENSIONS",
     "MeshLoadError",

@@ -57,7 +57,7 @@ _PLAN: dict[str, dict[str, tuple[int, dict[str, tuple]]]] = {
              "wall": (0.005, 0.007)},
         ),
         "bowl": (4, {"outer_radius": (0.065, 0.08), "base_angle_deg": (20.0, 28.0), "rim_angle_deg": (55.0, 68.0)}),
-        "banana": (4, {"length": (0.09, 0.12), "bend_deg": (80.0, 110.0), "radius": (0.017, 0.021)}),
+        "banana": (4, {"length": (0.09, 0.12), "bend_deg": (100.0, 130.0), "radius": (0.017, 0.021)}),
         "l_shape": (
             4,
             {"long_arm": (0.06, 0.09), "short_arm": (0.04, 0.06), "width": (0.03, 0.045), "thickness": (0.025, 0.04)},

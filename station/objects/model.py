@@ -15,7 +15,7 @@ import trimesh
 
 from station.objects.geometry import hull_mesh, obj_text
 
-OBJECT_SPLITS = ("seen", "similar", "novel", "user")
+MODEL_SPLITS = ("seen", "similar", "novel", "user")
 
 
 class SharedMesh(trimesh.Trimesh):
@@ -90,8 +90,8 @@ class ObjectModel:
     params: dict[str, Any]
 
     def __post_init__(self) -> None:
-        if self.split not in OBJECT_SPLITS:
-            raise ValueError(f"ObjectModel {self.name!r}: split must be one of {OBJECT_SPLITS}, got {self.split!r}")
+        if self.split not in MODEL_SPLITS:
+            raise ValueError(f"ObjectModel {self.name!r}: split must be one of {MODEL_SPLITS}, got {self.split!r}")
         if not (np.isfinite(self.mass) and self.mass > 0.0):
             raise ValueError(f"ObjectModel {self.name!r}: mass must be positive, got {self.mass}")
         if not (np.isfinite(self.friction) and self.friction >= 0.0):

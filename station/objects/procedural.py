@@ -427,7 +427,7 @@ FAMILIES: dict[str, Family] = {
         _family(
             banana,
             length=(0.12, 0.15),
-            bend_deg=(50.0, 80.0),
+            bend_deg=(65.0, 95.0),
             radius=(0.015, 0.019),
             tip_ratio=(0.3, 0.45),
             flatness=(0.85, 1.0),
