@@ -115,7 +115,8 @@ def run(out: Path, scenes: int, objects: int, sim_seconds: float) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m experiments.benchmark_station", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m experiments.benchmark_station",
+                                     description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=Path("runs/benchmark_station"))
     parser.add_argument("--scenes", type=int, default=3)
     parser.add_argument("--objects", type=int, default=8)

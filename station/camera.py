@@ -8,6 +8,7 @@ one set of intrinsics from `CameraSpec` (depth aligned to colour, as `rs2::align
 import dataclasses
 from dataclasses import dataclass
 
+import numpy as np
 from pydrake.geometry import (
     ClippingRange,
     ColorRenderCamera,
@@ -53,8 +54,10 @@ class CameraSystems:
     noise: DepthNoiseSystem
 
 
-def add_camera(builder: DiagramBuilder, scene_graph: SceneGraph, spec: CameraSpec) -> CameraSystems:
-    """Adds the sensor (fixed in the world at `spec.mount`) and its depth noise model to `builder`."""
+def add_camera(builder: DiagramBuilder, scene_graph: SceneGraph, spec: CameraSpec, seed: int = 0) -> CameraSystems:
+    """Adds the sensor (fixed in the world at `spec.mount`) and its depth noise model to `builder`.
+
+    The noise stream is seeded by (`seed`, `spec.noise.seed`): the scenario's seed changes it too."""
     add_renderer(scene_graph)
     color, depth = make_render_cameras(spec)
     sensor = builder.AddNamedSystem(
@@ -62,7 +65,9 @@ def add_camera(builder: DiagramBuilder, scene_graph: SceneGraph, spec: CameraSpe
         RgbdSensor(scene_graph.world_frame_id(), spec.mount.X_WC(), color, depth))
     builder.Connect(scene_graph.get_query_output_port(), sensor.query_object_input_port())
     # The camera's depth range is the noise model's validity range.
-    noise_config = dataclasses.replace(spec.noise, min_depth=spec.min_depth, max_depth=spec.max_depth)
+    noise_seed = int(np.random.SeedSequence([seed, spec.noise.seed]).generate_state(1)[0])
+    noise_config = dataclasses.replace(spec.noise, min_depth=spec.min_depth, max_depth=spec.max_depth,
+                                       seed=noise_seed)
     noise = builder.AddNamedSystem(
         f"{spec.name}_depth_noise", DepthNoiseSystem(spec.width, spec.height, spec.focal_x, noise_config))
     builder.Connect(sensor.depth_image_32F_output_port(), noise.get_input_port(0))

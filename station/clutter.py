@@ -8,7 +8,8 @@ deterministic for the scenario's seed:
   that roll more than `KEEP_MARGIN` beyond the clutter region (or off the table) are poured again on top of the
   pile (up to `MAX_POURS` pours in all).
 - `arranged`: each object takes its most natural resting pose (`ObjectModel.rest_rotations[0]`: bottles and mugs
-  upright, boxes flat) with a random yaw, placed without overlap inside the region by rejection sampling.
+  upright, boxes flat) with a random yaw, placed inside the region by rejection sampling so that the outlines seen
+  from above stay `ARRANGE_GAP` apart.
 """
 
 import time
@@ -19,6 +20,7 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.plant import AddMultibodyPlant
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
+from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
 from station.object_bodies import add_object
@@ -102,37 +104,54 @@ def _box_poses(models: list[ObjectModel], scenario: Scenario, rng: np.random.Gen
     return [slots[i] for i in range(len(models))]
 
 
-def _footprint_radius(model: ObjectModel, R: np.ndarray) -> float:
-    v = model.visual_mesh.vertices @ R.T
-    return float(np.max(np.linalg.norm(v[:, :2], axis=1)))
+def _footprint(model: ObjectModel, R: np.ndarray) -> np.ndarray:
+    """(n, 2) convex outline (counter-clockwise) of the object seen from above when rotated by R."""
+    xy = (model.visual_mesh.vertices @ R.T)[:, :2]
+    return xy[ConvexHull(xy).vertices]
+
+
+def _separated(a: np.ndarray, b: np.ndarray, gap: float) -> bool:
+    """Whether convex polygons a and b are at least `gap` apart along some edge normal (separating axes)."""
+    for poly in (a, b):
+        edges = np.roll(poly, -1, axis=0) - poly
+        normals = np.column_stack([edges[:, 1], -edges[:, 0]])
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        pa, pb = a @ normals.T, b @ normals.T
+        if np.any((pa.max(0) + gap < pb.min(0)) | (pb.max(0) + gap < pa.min(0))):
+            return True
+    return False
 
 
 def _arranged_poses(models: list[ObjectModel], scenario: Scenario, rng: np.random.Generator,
-                    ) -> list[RigidTransform]:
+                    attempts: int = 20) -> list[RigidTransform]:
+    """Rest poses with random yaw at random spots, outlines `ARRANGE_GAP` apart; retried in a new random order
+    `attempts` times before giving up."""
     c = scenario.clutter
-    half = np.asarray(c.extent) / 2.0
-    placed: list[tuple[np.ndarray, float]] = []
-    poses = []
-    for model in models:
-        yaw = RotationMatrix.MakeZRotation(rng.uniform(-np.pi, np.pi))
-        R = (yaw @ RotationMatrix(model.rest_rotations[0])).matrix()
-        r = _footprint_radius(model, R)
-        for _ in range(2000):
-            xy = np.asarray(c.center) + rng.uniform(-half + r, half - r) if np.all(half > r) else None
-            if xy is None:
+    lo, hi = np.asarray(c.center) - np.asarray(c.extent) / 2.0, np.asarray(c.center) + np.asarray(c.extent) / 2.0
+    for _ in range(attempts):
+        placed: dict[int, tuple[np.ndarray, RotationMatrix]] = {}
+        outlines: list[np.ndarray] = []
+        for i in rng.permutation(len(models)):
+            model = models[i]
+            for _ in range(300):
+                R = RotationMatrix.MakeZRotation(rng.uniform(-np.pi, np.pi)) @ RotationMatrix(model.rest_rotations[0])
+                outline = _footprint(model, R.matrix())
+                span_lo, span_hi = lo - outline.min(0), hi - outline.max(0)
+                if np.any(span_lo > span_hi):
+                    continue
+                xy = rng.uniform(span_lo, span_hi)
+                moved = outline + xy
+                if all(_separated(moved, other, ARRANGE_GAP) for other in outlines):
+                    outlines.append(moved)
+                    placed[i] = (xy, R)
+                    break
+            else:
                 break
-            if all(np.linalg.norm(xy - p) >= r + q + ARRANGE_GAP for p, q in placed):
-                break
-        else:
-            xy = None
-        if xy is None:
-            raise ClutterError(f"cannot arrange {len(models)} objects without overlap in a "
-                               f"{c.extent[0]:.2f} x {c.extent[1]:.2f} m region (failed at {model.name}); "
-                               "use fewer objects or a larger clutter.extent")
-        placed.append((xy, r))
-        z = model.rest_height(R) + 0.002
-        poses.append(RigidTransform(RotationMatrix(R), [xy[0], xy[1], z]))
-    return poses
+        if len(placed) == len(models):
+            return [RigidTransform(R, [xy[0], xy[1], models[i].rest_height(R.matrix()) + 0.002])
+                    for i, (xy, R) in sorted(placed.items())]
+    raise ClutterError(f"cannot arrange {len(models)} objects without overlap in a {c.extent[0]:.2f} x "
+                       f"{c.extent[1]:.2f} m region; use fewer objects or a larger clutter.extent")
 
 
 class _Settler:

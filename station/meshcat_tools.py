@@ -3,7 +3,6 @@
 from pathlib import Path
 
 import numpy as np
-
 from pydrake.geometry import Meshcat, MeshcatParams, MeshcatVisualizer
 
 

@@ -149,7 +149,7 @@ class ClutterConfig:
 
     mode: str = "cluttered"
     center: list[float] = field(default_factory=lambda: [0.5, 0.0])
-    extent: list[float] = field(default_factory=lambda: [0.36, 0.42])
+    extent: list[float] = field(default_factory=lambda: [0.40, 0.46])
     box_size: float = 0.22
     drop_height: float = 0.05
     settle_time: float = 1.5
@@ -173,6 +173,8 @@ class RobotConfig:
     q0: list[float] = field(default_factory=lambda: list(UR5E_HOME))
     gripper_width0: float = 0.085
     gripper_force0: float = 40.0
+    # Closing/opening speed of the jaws (rate of the opening width, m/s); the real 2F-85 does 0.02-0.15.
+    gripper_speed: float = 0.1
     # Joint PD gains of the arm's position driver (N m / rad, N m s / rad), with gravity feed-forward.
     arm_kp: list[float] = field(default_factory=lambda: [4000.0, 4000.0, 3000.0, 500.0, 500.0, 300.0])
     arm_kd: list[float] = field(default_factory=lambda: [160.0, 160.0, 120.0, 20.0, 20.0, 12.0])
@@ -183,6 +185,7 @@ class RobotConfig:
         _check_vec(self.arm_kd, 6, "robot.arm_kd")
         _check(0.0 <= self.gripper_width0 <= 0.085, "robot.gripper_width0 must be in [0, 0.085] m")
         _check(20.0 <= self.gripper_force0 <= 235.0, "robot.gripper_force0 must be in [20, 235] N")
+        _check(0.02 <= self.gripper_speed <= 0.15, "robot.gripper_speed must be in [0.02, 0.15] m/s")
         _check(all(k > 0 for k in self.arm_kp) and all(k >= 0 for k in self.arm_kd),
                "robot.arm_kp must be > 0 and robot.arm_kd >= 0")
 

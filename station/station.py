@@ -129,7 +129,7 @@ def make_station_with_parts(scenario: Scenario, meshcat: Meshcat | None = None, 
     parts = StationParts(plant, scene_graph, arm, gripper, bodies, models)
     _add_arm_driver(builder, plant, arm, scenario)
     _add_gripper_driver(builder, plant, gripper, scenario)
-    parts.camera = add_camera(builder, scene_graph, scenario.camera)
+    parts.camera = add_camera(builder, scene_graph, scenario.camera, seed=scenario.seed)
     cam = scenario.camera.name
     builder.ExportOutput(parts.camera.sensor.color_image_output_port(), f"{cam}.rgb_image")
     builder.ExportOutput(parts.camera.noise.get_output_port(0), f"{cam}.depth_image")
@@ -189,7 +189,8 @@ def _add_gripper_driver(builder: DiagramBuilder, plant: MultibodyPlant, gripper:
         "gripper_width", MatrixGain(np.array([[1.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 1.0]])))
     builder.Connect(plant.get_state_output_port(gripper), width_of_state.get_input_port())
     driver = builder.AddNamedSystem(
-        "gripper_driver", GripperDriver(scenario.plant.time_step, scenario.robot.gripper_width0))
+        "gripper_driver", GripperDriver(scenario.plant.time_step, scenario.robot.gripper_width0,
+                                        speed=scenario.robot.gripper_speed))
     builder.Connect(width_of_state.get_output_port(), driver.GetInputPort("state"))
     builder.Connect(driver.GetOutputPort("finger_desired_state"), plant.get_desired_state_input_port(gripper))
     builder.ExportInput(driver.GetInputPort("position"), "gripper.position")
