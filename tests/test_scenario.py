@@ -25,6 +25,8 @@ def test_overrides_apply_on_top_of_a_named_scenario():
     ("robot: {q0: [0, 0, 0]}", "robot.q0"),
     ("camera: {min_depth: 2.0, max_depth: 1.0}", "min_depth"),
     ("plant: {time_step: 0.0}", "time_step"),
+    ("camera: {noise: {baseline: -0.05}}", "baseline"),
+    ("robot: {gripper_speed: 0.5}", "robot.gripper_speed"),
 ])
 def test_bad_values_name_the_field(text, field):
     with pytest.raises(ScenarioError, match=field.replace(".", r"\.")):
