@@ -1,0 +1,110 @@
+"""Camera geometry: intrinsics, depth image -> point cloud, projection, camera <-> world.
+
+Camera frame C as Drake's RgbdSensor: x right, y down, z forward (metres). Pixel (u, v) = (column, row), pixel
+centres at integer coordinates. Depth images are float32 metres; 0, NaN, inf (and negatives) mean no return.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+class DepthError(ValueError):
+    """The depth image is unusable (wrong shape, no valid pixel, ...)."""
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics of an image of `width` x `height` pixels."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    def __post_init__(self):
+        if self.width <= 0 or self.height <= 0:
+            raise ValueError(f"Intrinsics: width and height must be > 0, got {self.width} x {self.height}")
+        if not (self.fx > 0 and self.fy > 0):
+            raise ValueError(f"Intrinsics: fx and fy must be > 0, got {self.fx}, {self.fy}")
+
+    @staticmethod
+    def from_matrix(K: np.ndarray, width: int, height: int) -> "Intrinsics":
+        K = np.asarray(K, dtype=np.float64)
+        return Intrinsics(int(width), int(height), float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(height, width), the shape of an image."""
+        return self.height, self.width
+
+    def scaled(self, factor: float) -> "Intrinsics":
+        """Intrinsics of the image resized by `factor` (pixel centres stay centres)."""
+        return Intrinsics(int(round(self.width * factor)), int(round(self.height * factor)), self.fx * factor,
+                          self.fy * factor, (self.cx + 0.5) * factor - 0.5, (self.cy + 0.5) * factor - 0.5)
+
+
+def valid_depth_mask(depth: np.ndarray) -> np.ndarray:
+    return np.isfinite(depth) & (depth > 0)
+
+
+def check_depth(depth: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+    """float32 (H, W) view of `depth`, or a DepthError naming what is wrong."""
+    depth = np.asarray(depth)
+    if depth.ndim == 3 and depth.shape[2] == 1:
+        depth = depth[:, :, 0]
+    if depth.ndim != 2:
+        raise DepthError(f"depth must be an (H, W) image, got shape {depth.shape}")
+    if depth.shape != intrinsics.shape:
+        raise DepthError(f"depth image is {depth.shape[1]} x {depth.shape[0]} but the intrinsics are for "
+                         f"{intrinsics.width} x {intrinsics.height}")
+    if not np.issubdtype(depth.dtype, np.floating):
+        raise DepthError(f"depth must be float metres, got dtype {depth.dtype}")
+    return depth.astype(np.float32, copy=False)
+
+
+def backproject(u: np.ndarray, v: np.ndarray, z: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+    """(N, 3) points in C of pixels (u, v) at depths z."""
+    u, v, z = (np.asarray(a, dtype=np.float64) for a in (u, v, z))
+    return np.stack([(u - intrinsics.cx) * z / intrinsics.fx, (v - intrinsics.cy) * z / intrinsics.fy, z], axis=-1)
+
+
+def depth_to_points(depth: np.ndarray, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Valid pixels of `depth` as points.
+
+    Returns points_C: (N, 3) float32 camera frame, metres; pixels: (N, 2) int64 (u, v) of each point, row-major
+    order. Raises DepthError when no pixel is valid.
+    """
+    depth = check_depth(depth, intrinsics)
+    v, u = np.nonzero(valid_depth_mask(depth))
+    if len(u) == 0:
+        raise DepthError("depth image has no valid pixel (all 0, NaN or inf)")
+    points = backproject(u, v, depth[v, u], intrinsics).astype(np.float32)
+    return points, np.column_stack([u, v]).astype(np.int64)
+
+
+def project(points_C: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+    """(N, 2) float pixel coordinates (u, v) of camera-frame points (z > 0 assumed)."""
+    p = np.asarray(points_C, dtype=np.float64)
+    return np.column_stack([intrinsics.fx * p[:, 0] / p[:, 2] + intrinsics.cx,
+                            intrinsics.fy * p[:, 1] / p[:, 2] + intrinsics.cy])
+
+
+def transform_points(X_AB: np.ndarray, points_B: np.ndarray) -> np.ndarray:
+    """Points expressed in B -> expressed in A, given the 4x4 pose X_AB."""
+    X_AB = np.asarray(X_AB, dtype=np.float64)
+    return np.asarray(points_B) @ X_AB[:3, :3].T + X_AB[:3, 3]
+
+
+def invert(X_AB: np.ndarray) -> np.ndarray:
+    X_AB = np.asarray(X_AB, dtype=np.float64)
+    X_BA = np.eye(4)
+    X_BA[:3, :3] = X_AB[:3, :3].T
+    X_BA[:3, 3] = -X_AB[:3, :3].T @ X_AB[:3, 3]
+    return X_BA
