@@ -1,0 +1,169 @@
+"""Grasp detection quality and speed on rendered held-out scenes: FlexLoG (each guidance) vs the antipodal baseline.
+
+    python -m experiments.benchmark_detection --out runs/benchmark_detection --scenes 30 \
+        --log_checkpoint path/to/log.pt [--heatmap_checkpoint path/to/heatmap.pt]
+
+For each object split and each held-out seed: pour `--objects` objects of that split onto the table, settle,
+render the station camera with its noise model, run every detector on the same depth image, and score the grasps
+with the GraspNet-1Billion metric on the known meshes and poses (AP, AP0.8, AP0.4). TOAP: mask guidance from the
+label image on one visible object per scene (chosen by the seed). Reports detections per second and the per-stage
+split. Scenes use seeds `--seed_offset + i`, kept apart from the seeds training data uses. Without
+`--log_checkpoint`, FlexLoG runs a seeded untrained model, and the report says so. A scene that fails is recorded
+with its error and the run goes on. Writes report.json and report.md to `--out`.
+"""
+
+import argparse
+import json
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from flexlog.baselines.antipodal import AntipodalDetector
+from flexlog.detector import FlexLoG
+from flexlog.evaluation import SceneObjects, evaluate_scene, scene_point_cloud, summarize, toap
+from flexlog.geometry import Intrinsics
+from flexlog.guidance import Heatmap, Mask, Uniform
+from flexlog.model import LoGConfig, LocalGraspModel
+from station.render import RenderedView, render_scene
+from station.scenario import load_scenario
+from station.scene import scene_for
+
+SPLITS = ("seen", "similar", "novel")
+
+
+@dataclass
+class DetectorEntry:
+    name: str
+    run: object  # callable(depth, intrinsics, guidance, X_WC, seed) -> GraspSet
+    timings: object  # callable() -> dict of the last call's stage times
+    guidance: object  # default guidance for AP (None for target-only)
+
+
+@dataclass
+class Tally:
+    ap: list = field(default_factory=list)
+    toap: list = field(default_factory=list)
+    seconds: list = field(default_factory=list)
+    stages: list = field(default_factory=list)
+    counts: list = field(default_factory=list)
+    errors: list = field(default_factory=list)
+
+
+def make_detectors(log_checkpoint: Path | None, heatmap_checkpoint: Path | None, k_regions: int
+                   ) -> tuple[list[DetectorEntry], str]:
+    if log_checkpoint is not None:
+        flexlog = FlexLoG.from_checkpoint(log_checkpoint, heatmap_checkpoint)
+        weights = f"LoG weights {log_checkpoint}"
+    else:
+        torch.manual_seed(0)
+        flexlog = FlexLoG(LocalGraspModel(LoGConfig()))
+        weights = "an UNTRAINED seeded LoG model (no --log_checkpoint given)"
+    flexlog.config.max_regions = k_regions
+    baseline = AntipodalDetector()
+    entries = [DetectorEntry("FlexLoG-uniform", flexlog.detect, lambda: flexlog.last.timings, Uniform())]
+    if flexlog.heatmap_model is not None:
+        entries.append(DetectorEntry("FlexLoG-heatmap", flexlog.detect, lambda: flexlog.last.timings,
+                                     Heatmap(k=k_regions)))
+    entries.append(DetectorEntry("antipodal", baseline.detect, lambda: baseline.last_timings, Uniform()))
+    return entries, weights
+
+
+def scene_objects(view: RenderedView) -> SceneObjects:
+    return SceneObjects(meshes=[o.mesh for o in view.objects], poses=[o.X_WO for o in view.objects],
+                        object_ids=[o.label for o in view.objects], frame="W")
+
+
+def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: int, log_checkpoint: Path | None,
+        heatmap_checkpoint: Path | None, k_regions: int) -> dict:
+    torch.set_num_threads(2)
+    detectors, weights = make_detectors(log_checkpoint, heatmap_checkpoint, k_regions)
+    tallies = {(d.name, s): Tally() for d in detectors for s in splits}
+    for split in splits:
+        for i in range(scenes):
+            seed = seed_offset + i
+            try:
+                scenario = load_scenario("demo", text=f"seed: {seed}\nobjects: {{split: {split}, count: {objects}}}")
+                view = render_scene(scenario, scene_for(scenario))[0]
+            except Exception as e:  # a scene that cannot be made is recorded for every detector
+                for d in detectors:
+                    tallies[(d.name, split)].errors.append(f"seed {seed}: scene: {e!r}")
+                continue
+            intrinsics = Intrinsics.from_matrix(view.K, view.depth.shape[1], view.depth.shape[0])
+            truth = scene_objects(view)
+            cloud = scene_point_cloud(truth, seed=seed)
+            visible = view.visible_objects()
+            target = visible[np.random.default_rng(seed).integers(len(visible))] if visible else None
+            for d in detectors:
+                tally = tallies[(d.name, split)]
+                try:
+                    start = time.perf_counter()
+                    grasps = d.run(view.depth, intrinsics, d.guidance, view.X_WC, seed)
+                    tally.seconds.append(time.perf_counter() - start)
+                    tally.stages.append(dict(d.timings()))
+                    tally.counts.append(len(grasps))
+                    tally.ap.append(evaluate_scene(grasps, truth, cloud=cloud))
+                    if target is not None:
+                        mask = Mask(view.label == target.label)
+                        target_grasps = d.run(view.depth, intrinsics, mask, view.X_WC, seed)
+                        tally.toap.append(toap(target_grasps, truth, target.label, cloud=cloud))
+                except Exception as e:
+                    tally.errors.append(f"seed {seed}: {e!r}\n{traceback.format_exc(limit=3)}")
+            print(f"{split} scene {i + 1}/{scenes} done", flush=True)
+    rows = []
+    for (name, split), t in tallies.items():
+        s = summarize(t.ap) if t.ap else {"AP": float("nan"), "AP0.8": float("nan"), "AP0.4": float("nan")}
+        stage_names = sorted({k for st in t.stages for k in st})
+        rows.append({
+            "detector": name, "split": split, "scenes": len(t.ap),
+            "AP": 100 * s["AP"], "AP0.8": 100 * s["AP0.8"], "AP0.4": 100 * s["AP0.4"],
+            "TOAP": 100 * float(np.mean(t.toap)) if t.toap else float("nan"),
+            "detections_per_s": 1.0 / float(np.median(t.seconds)) if t.seconds else float("nan"),
+            "grasps_per_scene": float(np.mean(t.counts)) if t.counts else 0.0,
+            "stage_ms": {k: 1e3 * float(np.median([st.get(k, 0.0) for st in t.stages])) for k in stage_names},
+            "errors": t.errors,
+        })
+    report = {"weights": weights, "scenes_per_split": scenes, "objects_per_scene": objects,
+              "seeds": [seed_offset, seed_offset + scenes - 1], "k_regions": k_regions, "rows": rows}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    lines = ["# Detection benchmark", "", f"FlexLoG with {weights}; {scenes} held-out cluttered scenes per split, "
+             f"{objects} objects each, seeds {seed_offset}..{seed_offset + scenes - 1}; K = {k_regions}.", "",
+             "| detector | split | AP | AP0.8 | AP0.4 | TOAP | det/s | grasps | errors |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['detector']} | {r['split']} | {r['AP']:.1f} | {r['AP0.8']:.1f} | {r['AP0.4']:.1f} | "
+                     f"{r['TOAP']:.1f} | {r['detections_per_s']:.2f} | {r['grasps_per_scene']:.0f} | "
+                     f"{len(r['errors'])} |")
+    lines += ["", "Median per-stage time (ms):", ""]
+    for r in rows:
+        lines.append(f"- {r['detector']} / {r['split']}: " + ", ".join(f"{k} {v:.1f}" for k, v in r["stage_ms"].items()))
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return report
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m experiments.benchmark_detection",
+                                     description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", type=Path, default=Path("runs/benchmark_detection"))
+    parser.add_argument("--scenes", type=int, default=30, help="held-out scenes per split")
+    parser.add_argument("--objects", type=int, default=8)
+    parser.add_argument("--splits", nargs="+", default=list(SPLITS), choices=SPLITS)
+    parser.add_argument("--seed_offset", type=int, default=1_000_000)
+    parser.add_argument("--log_checkpoint", type=Path, default=None)
+    parser.add_argument("--heatmap_checkpoint", type=Path, default=None)
+    parser.add_argument("--k_regions", type=int, default=48)
+    args = parser.parse_args(argv)
+    for path in (args.log_checkpoint, args.heatmap_checkpoint):
+        if path is not None and not path.is_file():
+            parser.error(f"checkpoint not found: {path}")
+    run(args.out, args.scenes, args.objects, args.splits, args.seed_offset, args.log_checkpoint,
+        args.heatmap_checkpoint, args.k_regions)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
