@@ -50,7 +50,7 @@ def decode(output: LoGOutput, centres_C: np.ndarray, R_CL: np.ndarray, region_id
         rows = torch.arange(k)
         bin_prob = theta_prob[rows, bins].numpy()
         residual = output.theta_residual[rows, bins].numpy()
-        width = model_config.width_ref * torch.exp(output.width_log[rows, bins]).numpy()
+        width = model_config.width_ref * np.exp(output.width_log[rows, bins].numpy().astype(np.float64))
         anchor_prob = torch.sigmoid(output.anchor_logits).numpy()
         offsets = output.offset.numpy() * model_config.max_offset
     theta = theta_of_bin(bins.numpy(), residual, model_config.theta_bins)

@@ -54,7 +54,9 @@ class FlexLoGSystem(LeafSystem):
         X_WC = self._X_WC_port.Eval(context).GetAsMatrix4()
         guidance: GuidanceRequest = (self._guidance_port.Eval(context) if self._guidance_port.HasValue(context)
                                      else Uniform())
-        grasps = self._detector.detect(depth, self._intrinsics, guidance, X_WC=X_WC, seed=self._seed)
+        rgb = (np.array(self._rgb_port.Eval(context).data, copy=False)[:, :, :3] if self._rgb_port.HasValue(context)
+               else None)
+        grasps = self._detector.detect(depth, self._intrinsics, guidance, X_WC=X_WC, seed=self._seed, rgb=rgb)
         value.set_value((grasps, self._detector.last))
 
     def _CalcGrasps(self, context, output):

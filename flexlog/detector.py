@@ -1,0 +1,168 @@
+"""The FlexLoG detector: depth + guidance -> ranked 6-DoF grasps (paper Fig. 4), with per-stage timings.
+
+    detector = FlexLoG.from_checkpoint("log.pt", heatmap_path="heatmap.pt")
+    grasps_W = detector.detect(depth, intrinsics, Uniform(), X_WC=X_WC)
+
+Stages: point cloud -> guidance picks region centres -> regions (ball query + FPS, local frames) -> Local Grasp
+model -> decode -> restriction to the target (box / mask / click guidance) -> collision filter against the
+observed points with the gripper boxes -> NMS -> ranking. Knows nothing of Drake (`flexlog/system.py` adapts it).
+"""
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from flexlog.checkpoint import load_checkpoint, load_log
+from flexlog.decode import DecodeConfig, decode
+from flexlog.geometry import Intrinsics, check_depth, depth_to_points, project
+from flexlog.grasp import GraspSet, nms
+from flexlog.gripper import GripperModel, check_grasps
+from flexlog.guidance import GuidanceRequest, Heatmap, Uniform, select_centres
+from flexlog.heatmap_net import HeatmapConfig, HeatmapNet
+from flexlog.model import LocalGraspModel
+from flexlog.regions import RegionConfig, make_regions
+
+
+@dataclass
+class FlexLoGConfig:
+    """Detector settings (the network's own settings live in its checkpoint)."""
+
+    region: RegionConfig = field(default_factory=RegionConfig)
+    decode: DecodeConfig = field(default_factory=DecodeConfig)
+    max_regions: int = 48  # for heatmap / target guidance; uniform guidance uses its whole grid
+    batch_size: int = 256  # regions per forward pass
+    nms_distance: float = 0.03
+    nms_angle_deg: float = 30.0
+    max_grasps: int = 100
+    collision_filter: bool = True
+    collision_stride: int = 1  # use every n-th pixel's point (rows and columns) for the collision check
+
+    def __post_init__(self):
+        if self.max_regions < 1 or self.batch_size < 1 or self.max_grasps < 1 or self.collision_stride < 1:
+            raise ValueError("FlexLoGConfig: max_regions, batch_size, max_grasps and collision_stride must be >= 1")
+
+
+@dataclass
+class Detection:
+    """What one call of `FlexLoG.detect` produced besides the grasps."""
+
+    reason: str = ""
+    heatmap: np.ndarray | None = None  # (H, W) float32: best local score per region spliced into the image
+    guidance_heatmap: np.ndarray | None = None  # (H, W) float32 of the heatmap guidance network
+    n_regions: int = 0
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+class FlexLoG:
+    """The grasp detector object (plain Python; see `FlexLoGSystem` for the Drake block)."""
+
+    def __init__(self, model: LocalGraspModel, heatmap_model: HeatmapNet | None = None,
+                 config: FlexLoGConfig | None = None, gripper: GripperModel | None = None):
+        self.model = model.eval()
+        self.heatmap_model = heatmap_model.eval() if heatmap_model is not None else None
+        self.config = config or FlexLoGConfig()
+        self.gripper = gripper or GripperModel()
+        self.last = Detection()
+
+    @staticmethod
+    def from_checkpoint(log_path: str | Path, heatmap_path: str | Path | None = None,
+                        config: FlexLoGConfig | None = None) -> "FlexLoG":
+        model, _ = load_log(log_path)
+        heatmap_model = None
+        if heatmap_path is not None:
+            ckpt = load_checkpoint(heatmap_path, "heatmap")
+            heatmap_model = HeatmapNet(HeatmapConfig(**ckpt.config))
+            heatmap_model.load_state_dict(ckpt.state_dict)
+        return FlexLoG(model, heatmap_model, config)
+
+    def detect(self, depth: np.ndarray, intrinsics: Intrinsics, guidance: GuidanceRequest | None = None,
+               X_WC: np.ndarray | None = None, seed: int = 0, rgb: np.ndarray | None = None) -> GraspSet:
+        """Ranked grasps (camera frame, or world frame when `X_WC` (4x4) is given); details in `self.last`.
+
+        depth: (H, W) float32 metres; rgb: optional (H, W, 3) uint8 for an RGB-D heatmap network."""
+        guidance = guidance if guidance is not None else Uniform()
+        cfg = self.config
+        timings: dict[str, float] = {}
+        clock = time.perf_counter()
+        start = clock
+
+        def lap(name: str) -> None:
+            nonlocal clock
+            now = time.perf_counter()
+            timings[name] = now - clock
+            clock = now
+
+        depth = check_depth(depth, intrinsics)
+        points_C, pixels = depth_to_points(depth, intrinsics)
+        lap("cloud")
+        max_centres = None if isinstance(guidance, Uniform) else cfg.max_regions
+        centres = select_centres(guidance, depth, intrinsics, heatmap_model=self.heatmap_model,
+                                 max_centres=max_centres, seed=seed, rgb=rgb)
+        lap("guidance")
+        frame = "W" if X_WC is not None else "C"
+        self.last = Detection(reason=centres.reason, guidance_heatmap=getattr(centres, "heatmap", None),
+                              timings=timings)
+        if len(centres.points_C) == 0:
+            timings["total"] = time.perf_counter() - start
+            return GraspSet.empty(frame)
+        regions = make_regions(points_C, centres, cfg.region)
+        kept = np.nonzero(regions.keep)[0]
+        self.last.n_regions = len(kept)
+        lap("regions")
+        if len(kept) == 0:
+            self.last.reason = "no region has enough points"
+            timings["total"] = time.perf_counter() - start
+            return GraspSet.empty(frame)
+        outputs = []
+        with torch.inference_mode():
+            points_L = torch.from_numpy(np.ascontiguousarray(regions.points_L[kept], dtype=np.float32))
+            for i in range(0, len(kept), cfg.batch_size):
+                outputs.append(self.model(points_L[i:i + cfg.batch_size]))
+        output = type(outputs[0])(*[torch.cat([getattr(o, f) for o in outputs]) for f in outputs[0]._fields])
+        lap("network")
+        grasps = decode(output, regions.centres_C[kept], regions.R_CL[kept], kept,
+                        self.model.anchors_gamma.numpy(), self.model.anchors_beta.numpy(), self.model.config,
+                        cfg.decode)
+        lap("decode")
+        if centres.target_mask is not None and len(grasps):
+            uv = np.round(project(grasps.t, intrinsics)).astype(int)
+            inside = (uv[:, 0] >= 0) & (uv[:, 0] < intrinsics.width) & (uv[:, 1] >= 0) & (uv[:, 1] < intrinsics.height)
+            on_target = np.zeros(len(grasps), dtype=bool)
+            on_target[inside] = centres.target_mask[uv[inside, 1], uv[inside, 0]]
+            grasps = grasps.take(np.nonzero(on_target)[0])
+            if len(grasps) == 0:
+                self.last.reason = "no grasp on the target"
+        if cfg.collision_filter and len(grasps):
+            sub = (pixels[:, 0] % cfg.collision_stride == 0) & (pixels[:, 1] % cfg.collision_stride == 0)
+            check = check_grasps(points_C[sub], grasps, self.gripper, min_between=1)
+            grasps = grasps.take(np.nonzero(~check.collides)[0])
+            if len(grasps) == 0 and not self.last.reason:
+                self.last.reason = "every predicted grasp collides with the observed points"
+        lap("collision")
+        if len(grasps):
+            grasps = grasps.take(nms(grasps, cfg.nms_distance, np.deg2rad(cfg.nms_angle_deg)))
+            grasps = grasps.take(np.arange(min(cfg.max_grasps, len(grasps))))
+        lap("nms")
+        if isinstance(guidance, (Uniform, Heatmap)):
+            cell = guidance.grid_px if isinstance(guidance, Uniform) else guidance.cell_px
+            self.last.heatmap = _splice_heatmap(output, centres.pixels[regions.index[kept]], intrinsics, cell)
+        timings["total"] = time.perf_counter() - start
+        if X_WC is not None:
+            grasps = grasps.transformed(np.asarray(X_WC, dtype=np.float64), "W")
+        return grasps
+
+
+def _splice_heatmap(output, pixels: np.ndarray, intrinsics: Intrinsics, cell_px: int) -> np.ndarray:
+    """(H, W) image: each region's best anchor score painted over the cell_px x cell_px cell around its pixel."""
+    with torch.no_grad():
+        best = torch.sigmoid(output.anchor_logits).max(dim=1).values.numpy().astype(np.float32)
+    image = np.zeros(intrinsics.shape, dtype=np.float32)
+    half = cell_px // 2
+    for (u, v), s in zip(pixels, best, strict=True):
+        v0, u0 = max(v - half, 0), max(u - half, 0)
+        cell = image[v0:v + cell_px - half, u0:u + cell_px - half]
+        np.maximum(cell, s, out=cell)
+    return image

@@ -1,0 +1,80 @@
+import numpy as np
+import pytest
+import torch
+
+from flexlog.detector import FlexLoG, FlexLoGConfig
+from flexlog.geometry import DepthError, depth_to_points, project
+from flexlog.grasp import GraspSet
+from flexlog.gripper import check_grasps
+from flexlog.guidance import Box, Click, GuidanceError, Mask, Uniform
+from flexlog.model import LoGConfig, LocalGraspModel
+from rendered import rendered_view
+
+COARSE = Uniform(grid_px=40)  # ~200 regions: the full 12 px grid is a benchmark, not a unit test
+
+
+@pytest.fixture(scope="module")
+def detector():
+    torch.manual_seed(0)
+    return FlexLoG(LocalGraspModel(LoGConfig()), config=FlexLoGConfig())
+
+
+def test_uniform_detection_is_ranked_collision_free_and_deterministic(detector):
+    _, view, intrinsics = rendered_view()
+    grasps = detector.detect(view.depth, intrinsics, COARSE)
+    assert 0 < len(grasps) <= detector.config.max_grasps and grasps.frame == "C"
+    assert np.all(np.diff(grasps.score) <= 0)
+    assert np.all((grasps.width > 0) & (grasps.width <= 0.085))
+    points, _ = depth_to_points(view.depth, intrinsics)
+    assert not check_grasps(points, grasps, detector.gripper, min_between=1).collides.any()
+    again = detector.detect(view.depth, intrinsics, COARSE)
+    np.testing.assert_array_equal(again.to_rows(), grasps.to_rows())
+    assert set(detector.last.timings) >= {"cloud", "guidance", "regions", "network", "decode", "collision", "total"}
+    heat = detector.last.heatmap
+    assert heat.shape == view.depth.shape and heat.dtype == np.float32
+    assert 0 < heat.max() <= 1 and heat.min() >= 0
+
+
+def test_world_frame_output_is_the_camera_output_moved(detector):
+    _, view, intrinsics = rendered_view()
+    camera = detector.detect(view.depth, intrinsics, COARSE)
+    world = detector.detect(view.depth, intrinsics, COARSE, X_WC=view.X_WC)
+    assert world.frame == "W"
+    np.testing.assert_allclose(world.X, view.X_WC @ camera.X, atol=1e-9)
+
+
+def test_mask_guidance_returns_only_grasps_on_the_target(detector):
+    _, view, intrinsics = rendered_view()
+    target = view.visible_objects()[0]
+    mask = view.label == target.label
+    grasps = detector.detect(view.depth, intrinsics, Mask(mask))
+    assert len(grasps) > 0
+    uv = np.round(project(grasps.t, intrinsics)).astype(int)
+    assert mask[uv[:, 1], uv[:, 0]].all()
+    assert detector.last.n_regions <= detector.config.max_regions
+
+
+def test_box_and_click_guidance(detector):
+    _, view, intrinsics = rendered_view()
+    target = view.visible_objects()[0]
+    v, u = np.nonzero(view.label == target.label)
+    box = (int(u.min()), int(v.min()), int(u.max()) + 1, int(v.max()) + 1)
+    grasps = detector.detect(view.depth, intrinsics, Box(box))
+    uv = np.round(project(grasps.t, intrinsics)).astype(int)
+    assert len(grasps) > 0
+    assert np.all((uv[:, 0] >= box[0]) & (uv[:, 0] < box[2]) & (uv[:, 1] >= box[1]) & (uv[:, 1] < box[3]))
+    i = len(u) // 2
+    clicked = detector.detect(view.depth, intrinsics, Click(((int(u[i]), int(v[i])),)))
+    assert isinstance(clicked, GraspSet)
+
+
+def test_bad_inputs_are_clear(detector):
+    _, view, intrinsics = rendered_view()
+    with pytest.raises(GuidanceError, match="outside"):
+        detector.detect(view.depth, intrinsics, Click(((5000, 10),)))
+    with pytest.raises(DepthError, match="no valid pixel"):
+        detector.detect(np.zeros_like(view.depth), intrinsics, COARSE)
+    with pytest.raises(DepthError, match="intrinsics"):
+        detector.detect(view.depth[:100], intrinsics, COARSE)
+    empty = detector.detect(view.depth, intrinsics, Mask(np.zeros_like(view.depth, dtype=bool)))
+    assert len(empty) == 0 and "empty" in detector.last.reason

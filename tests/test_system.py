@@ -1,0 +1,71 @@
+"""FlexLoGSystem: driven by FixValue alone, and wired to the station's camera in a diagram."""
+
+import numpy as np
+import pytest
+import torch
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import ConstantValueSource, ConstantVectorSource
+from pydrake.systems.sensors import ImageDepth32F
+
+from flexlog.detector import FlexLoG
+from flexlog.geometry import Intrinsics
+from flexlog.grasp import GraspSet
+from flexlog.guidance import Mask, Uniform
+from flexlog.model import LoGConfig, LocalGraspModel
+from flexlog.system import FlexLoGSystem
+from rendered import rendered_view
+from station.station import make_station
+
+
+@pytest.fixture(scope="module")
+def detector():
+    torch.manual_seed(0)
+    return FlexLoG(LocalGraspModel(LoGConfig()))
+
+
+def test_fixed_inputs_give_world_frame_grasps_and_a_heatmap(detector):
+    _, view, intrinsics = rendered_view()
+    system = FlexLoGSystem(detector, intrinsics, seed=3)
+    context = system.CreateDefaultContext()
+    image = ImageDepth32F(intrinsics.width, intrinsics.height)
+    image.mutable_data[:, :, 0] = view.depth
+    system.GetInputPort("depth_image").FixValue(context, image)
+    system.GetInputPort("X_WC").FixValue(context, RigidTransform(view.X_WC))
+    system.GetInputPort("guidance").FixValue(context, AbstractValue.Make(Uniform(grid_px=40)))
+    grasps = system.GetOutputPort("grasps_W").Eval(context)
+    assert isinstance(grasps, GraspSet) and grasps.frame == "W" and len(grasps) > 0
+    expected = detector.detect(view.depth, intrinsics, Uniform(grid_px=40), X_WC=view.X_WC, seed=3)
+    np.testing.assert_allclose(grasps.to_rows(), expected.to_rows())
+    heatmap = system.GetOutputPort("grasp_heatmap").Eval(context)
+    assert heatmap.data.max() > 0
+    # Target guidance through the same port.
+    target = view.visible_objects()[0]
+    system.GetInputPort("guidance").FixValue(context, AbstractValue.Make(Mask(view.label == target.label)))
+    on_target = system.GetOutputPort("grasps_W").Eval(context)
+    assert 0 < len(on_target) <= len(grasps) + 100
+
+
+def test_wired_to_the_station_camera(detector):
+    scenario, _, intrinsics = rendered_view()
+    builder = DiagramBuilder()
+    station = builder.AddNamedSystem("station", make_station(scenario))
+    flexlog = builder.AddNamedSystem("flexlog", FlexLoGSystem(detector, Intrinsics.from_matrix(
+        scenario.camera.intrinsics(), scenario.camera.width, scenario.camera.height)))
+    builder.Connect(station.GetOutputPort("camera0.depth_image"), flexlog.GetInputPort("depth_image"))
+    builder.Connect(station.GetOutputPort("camera0.X_WC"), flexlog.GetInputPort("X_WC"))
+    builder.Connect(station.GetOutputPort("camera0.rgb_image"), flexlog.GetInputPort("rgb_image"))
+    guidance = builder.AddSystem(ConstantValueSource(AbstractValue.Make(Uniform(grid_px=40))))
+    builder.Connect(guidance.get_output_port(), flexlog.GetInputPort("guidance"))
+    for name, value in (("ur5e.position", scenario.robot.q0), ("gripper.position", [0.085]),
+                        ("gripper.force_limit", [40.0])):
+        builder.Connect(builder.AddSystem(ConstantVectorSource(value)).get_output_port(), station.GetInputPort(name))
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    grasps = diagram.GetSubsystemByName("flexlog").GetOutputPort("grasps_W").Eval(
+        flexlog.GetMyContextFromRoot(context))
+    assert len(grasps) > 0 and grasps.frame == "W"
+    # Grasps lie on what the camera sees of the table (1.4 x 1.6 m top at z = 0), not behind the camera.
+    x, y, z = grasps.t.T
+    assert np.all((x > -0.4) & (x < 1.1) & (np.abs(y) < 0.85) & (z > -0.02) & (z < 0.3))
