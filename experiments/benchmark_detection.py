@@ -27,7 +27,7 @@ from flexlog.detector import FlexLoG
 from flexlog.evaluation import SceneObjects, evaluate_scene, scene_point_cloud, summarize, toap
 from flexlog.geometry import Intrinsics
 from flexlog.guidance import Heatmap, Mask, Uniform
-from flexlog.model import LoGConfig, LocalGraspModel
+from flexlog.model import LocalGraspModel, LoGConfig
 from station.render import RenderedView, render_scene
 from station.scenario import load_scenario
 from station.scene import scene_for
@@ -132,14 +132,16 @@ def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: in
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     lines = ["# Detection benchmark", "", f"FlexLoG with {weights}; {scenes} held-out cluttered scenes per split, "
              f"{objects} objects each, seeds {seed_offset}..{seed_offset + scenes - 1}; K = {k_regions}.", "",
-             "| detector | split | AP | AP0.8 | AP0.4 | TOAP | det/s | grasps | errors |", "|---|---|---|---|---|---|---|---|---|"]
+             "| detector | split | AP | AP0.8 | AP0.4 | TOAP | det/s | grasps | errors |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['detector']} | {r['split']} | {r['AP']:.1f} | {r['AP0.8']:.1f} | {r['AP0.4']:.1f} | "
                      f"{r['TOAP']:.1f} | {r['detections_per_s']:.2f} | {r['grasps_per_scene']:.0f} | "
                      f"{len(r['errors'])} |")
     lines += ["", "Median per-stage time (ms):", ""]
     for r in rows:
-        lines.append(f"- {r['detector']} / {r['split']}: " + ", ".join(f"{k} {v:.1f}" for k, v in r["stage_ms"].items()))
+        stages = ", ".join(f"{k} {v:.1f}" for k, v in r["stage_ms"].items())
+        lines.append(f"- {r['detector']} / {r['split']}: {stages}")
     (out / "report.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return report

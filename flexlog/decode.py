@@ -35,12 +35,13 @@ def theta_of_bin(bin_index: np.ndarray, residual: np.ndarray, bins: int = 6) -> 
 
 def decode(output: LoGOutput, centres_C: np.ndarray, R_CL: np.ndarray, region_ids: np.ndarray,
            anchors_gamma: np.ndarray, anchors_beta: np.ndarray, model_config: LoGConfig,
-           config: DecodeConfig = DecodeConfig()) -> GraspSet:
+           config: DecodeConfig | None = None) -> GraspSet:
     """Grasps (camera frame, unsorted) from the model's `output` for K regions.
 
     centres_C: (K, 3) region centres, camera frame (m); R_CL: (K, 3, 3) region frames; region_ids: (K,) ids kept
     in `GraspSet.region_id`.
     """
+    config = config or DecodeConfig()
     k = output.theta_logits.shape[0]
     if k == 0:
         return GraspSet.empty("C")
