@@ -74,7 +74,7 @@ def make_detectors(log_checkpoint: Path | None, heatmap_checkpoint: Path | None,
 
 def scene_objects(view: RenderedView) -> SceneObjects:
     return SceneObjects(meshes=[o.mesh for o in view.objects], poses=[o.X_WO for o in view.objects],
-                        object_ids=[o.label for o in view.objects], frame="W")
+                        object_ids=[o.label for o in view.objects], frame="W", obstacles=view.obstacles)
 
 
 def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: int, log_checkpoint: Path | None,

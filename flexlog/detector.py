@@ -15,13 +15,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from flexlog.checkpoint import load_checkpoint, load_log
+from flexlog.checkpoint import load_log
 from flexlog.decode import DecodeConfig, decode
 from flexlog.geometry import Intrinsics, check_depth, depth_to_points, project
 from flexlog.grasp import GraspSet, nms
 from flexlog.gripper import GripperModel, check_grasps
 from flexlog.guidance import GuidanceRequest, Heatmap, Uniform, select_centres
-from flexlog.heatmap_net import HeatmapConfig, HeatmapNet
+from flexlog.heatmap_net import HeatmapNet, load_heatmap
 from flexlog.model import LocalGraspModel
 from flexlog.regions import RegionConfig, make_regions
 
@@ -71,11 +71,7 @@ class FlexLoG:
     def from_checkpoint(log_path: str | Path, heatmap_path: str | Path | None = None,
                         config: FlexLoGConfig | None = None) -> "FlexLoG":
         model, _ = load_log(log_path)
-        heatmap_model = None
-        if heatmap_path is not None:
-            ckpt = load_checkpoint(heatmap_path, "heatmap")
-            heatmap_model = HeatmapNet(HeatmapConfig(**ckpt.config))
-            heatmap_model.load_state_dict(ckpt.state_dict)
+        heatmap_model = load_heatmap(heatmap_path)[0] if heatmap_path is not None else None
         return FlexLoG(model, heatmap_model, config)
 
     def detect(self, depth: np.ndarray, intrinsics: Intrinsics, guidance: GuidanceRequest | None = None,

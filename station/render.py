@@ -14,7 +14,7 @@ import trimesh
 from station import images
 from station.scenario import CameraMount, Scenario
 from station.scene import Scene
-from station.station import make_station_with_parts
+from station.station import BIN_INNER, X_WBIN, make_station_with_parts
 
 
 @dataclass
@@ -36,10 +36,26 @@ class RenderedView:
     K: np.ndarray  # (3, 3) intrinsics
     X_WC: np.ndarray  # (4, 4) camera optical frame in the world
     objects: list[RenderedObject] = field(default_factory=list)
+    obstacles: list[trimesh.Trimesh] = field(default_factory=list)  # static environment above the table, world
 
     def visible_objects(self, min_pixels: int = 200) -> list[RenderedObject]:
         counts = {o.label: int(np.count_nonzero(self.label == o.label)) for o in self.objects}
         return [o for o in self.objects if counts[o.label] >= min_pixels]
+
+
+def bin_meshes() -> list[trimesh.Trimesh]:
+    """The drop bin's floor and walls as world-frame boxes (the table top is the plane z = 0)."""
+    (ix, iy, h), t = BIN_INNER, 0.01
+    parts = [((0, 0, t / 2), (ix + 2 * t, iy + 2 * t, t)),
+             ((ix / 2 + t / 2, 0, h / 2), (t, iy + 2 * t, h)), ((-ix / 2 - t / 2, 0, h / 2), (t, iy + 2 * t, h)),
+             ((0, iy / 2 + t / 2, h / 2), (ix, t, h)), ((0, -iy / 2 - t / 2, h / 2), (ix, t, h))]
+    X_WBin = X_WBIN.GetAsMatrix4()
+    meshes = []
+    for centre, extents in parts:
+        X = X_WBin.copy()
+        X[:3, 3] += X_WBin[:3, :3] @ np.asarray(centre)
+        meshes.append(trimesh.creation.box(extents=extents, transform=X))
+    return meshes
 
 
 def render_scene(scenario: Scenario, scene: Scene, mounts: list[CameraMount] | None = None,
@@ -72,5 +88,5 @@ def render_scene(scenario: Scenario, scene: Scene, mounts: list[CameraMount] | N
             depth_ideal=images.depth_array(sensor.depth_image_32F_output_port().Eval(sensor_context)),
             rgb=images.rgb_array(station.GetOutputPort(f"{cam}.rgb_image").Eval(context)),
             label=images.label_array(station.GetOutputPort(f"{cam}.label_image").Eval(context)),
-            K=scenario.camera.intrinsics(), X_WC=X_WC_m, objects=objects))
+            K=scenario.camera.intrinsics(), X_WC=X_WC_m, objects=objects, obstacles=bin_meshes()))
     return views

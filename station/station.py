@@ -41,7 +41,7 @@ from station.scene import Scene, scene_for
 
 TABLE_URL = "package://station/models/environment/table.sdf"
 BIN_URL = "package://station/models/environment/bin.sdf"
-X_WBin = RigidTransform([0.0, -0.48, 0.0])  # drop bin beside the robot, on the table
+X_WBIN = RigidTransform([0.0, -0.48, 0.0])  # drop bin beside the robot, on the table
 BIN_INNER = (0.26, 0.30, 0.10)  # inner x, y extents and wall height (m), as in bin.sdf
 
 
@@ -57,7 +57,7 @@ def add_environment(plant: MultibodyPlant, parser: Parser | None = None) -> tupl
     plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("top", table),
                      RigidTransform([0.35, 0.0, -0.025]))
     (bin_,) = parser.AddModels(url=BIN_URL)
-    plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("bin_body", bin_), X_WBin)
+    plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("bin_body", bin_), X_WBIN)
     return table, bin_
 
 

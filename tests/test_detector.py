@@ -1,14 +1,14 @@
 import numpy as np
 import pytest
 import torch
+from rendered import rendered_view
 
 from flexlog.detector import FlexLoG, FlexLoGConfig
 from flexlog.geometry import DepthError, depth_to_points, project
 from flexlog.grasp import GraspSet
 from flexlog.gripper import check_grasps
 from flexlog.guidance import Box, Click, GuidanceError, Mask, Uniform
-from flexlog.model import LoGConfig, LocalGraspModel
-from rendered import rendered_view
+from flexlog.model import LocalGraspModel, LoGConfig
 
 COARSE = Uniform(grid_px=40)  # ~200 regions: the full 12 px grid is a benchmark, not a unit test
 
@@ -78,3 +78,32 @@ def test_bad_inputs_are_clear(detector):
         detector.detect(view.depth[:100], intrinsics, COARSE)
     empty = detector.detect(view.depth, intrinsics, Mask(np.zeros_like(view.depth, dtype=bool)))
     assert len(empty) == 0 and "empty" in detector.last.reason
+
+
+def test_heatmap_guidance_with_a_heatmap_network(detector):
+    from flexlog.guidance import Heatmap
+    from flexlog.heatmap_net import HeatmapConfig, HeatmapNet
+
+    _, view, intrinsics = rendered_view()
+    torch.manual_seed(1)
+    with_heatmap = FlexLoG(detector.model, HeatmapNet(HeatmapConfig()))
+    grasps = with_heatmap.detect(view.depth, intrinsics, Heatmap(k=16))
+    assert 0 < with_heatmap.last.n_regions <= 16
+    assert len(grasps) > 0 and np.all(np.diff(grasps.score) <= 0)
+    assert with_heatmap.last.guidance_heatmap.shape == view.depth.shape
+    with pytest.raises(ValueError, match="heatmap"):
+        detector.detect(view.depth, intrinsics, Heatmap(k=16))  # no heatmap network loaded
+
+
+def test_detector_loads_from_checkpoints(detector, tmp_path):
+    from flexlog.checkpoint import CheckpointError, save_log
+    from flexlog.heatmap_net import HeatmapConfig, HeatmapNet, save_heatmap
+
+    _, view, intrinsics = rendered_view()
+    save_log(tmp_path / "log.pt", detector.model)
+    save_heatmap(tmp_path / "heatmap.pt", HeatmapNet(HeatmapConfig()))
+    loaded = FlexLoG.from_checkpoint(tmp_path / "log.pt", tmp_path / "heatmap.pt")
+    np.testing.assert_array_equal(loaded.detect(view.depth, intrinsics, COARSE).to_rows(),
+                                  detector.detect(view.depth, intrinsics, COARSE).to_rows())
+    with pytest.raises(CheckpointError, match="missing.pt"):
+        FlexLoG.from_checkpoint(tmp_path / "missing.pt")

@@ -8,14 +8,14 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantValueSource, ConstantVectorSource
 from pydrake.systems.sensors import ImageDepth32F
+from rendered import rendered_view
 
 from flexlog.detector import FlexLoG
 from flexlog.geometry import Intrinsics
 from flexlog.grasp import GraspSet
 from flexlog.guidance import Mask, Uniform
-from flexlog.model import LoGConfig, LocalGraspModel
+from flexlog.model import LocalGraspModel, LoGConfig
 from flexlog.system import FlexLoGSystem
-from rendered import rendered_view
 from station.station import make_station
 
 
