@@ -37,12 +37,16 @@ class FlexLoGConfig:
     nms_distance: float = 0.03
     nms_angle_deg: float = 30.0
     max_grasps: int = 100
+    # Only the best-scoring decoded grasps go on to the collision check and NMS (a full uniform grid decodes
+    # ~25k); 20 x max_grasps leaves NMS plenty to choose from.
+    max_candidates: int = 2000
     collision_filter: bool = True
     collision_stride: int = 1  # use every n-th pixel's point (rows and columns) for the collision check
 
     def __post_init__(self):
-        if self.max_regions < 1 or self.batch_size < 1 or self.max_grasps < 1 or self.collision_stride < 1:
-            raise ValueError("FlexLoGConfig: max_regions, batch_size, max_grasps and collision_stride must be >= 1")
+        for name in ("max_regions", "batch_size", "max_grasps", "max_candidates", "collision_stride"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"FlexLoGConfig.{name} must be >= 1, got {getattr(self, name)}")
 
 
 @dataclass
@@ -131,6 +135,8 @@ class FlexLoG:
             grasps = grasps.take(np.nonzero(on_target)[0])
             if len(grasps) == 0:
                 self.last.reason = "no grasp on the target"
+        if len(grasps) > cfg.max_candidates:
+            grasps = grasps.take(np.argsort(-grasps.score, kind="stable")[:cfg.max_candidates])
         if cfg.collision_filter and len(grasps):
             sub = (pixels[:, 0] % cfg.collision_stride == 0) & (pixels[:, 1] % cfg.collision_stride == 0)
             check = check_grasps(points_C[sub], grasps, self.gripper, min_between=1)
