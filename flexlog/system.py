@@ -20,6 +20,9 @@ from flexlog.guidance import GuidanceRequest, Uniform
 class FlexLoGSystem(LeafSystem):
     """Ranked grasps in the world frame from a depth image, the camera pose and a guidance request.
 
+    `detector` is a `FlexLoG`, or any object with the same `detect(depth, intrinsics, guidance, X_WC=, seed=)`
+    method (e.g. the antipodal baseline), so that every grasp source plugs into a diagram the same way.
+
     @system{FlexLoGSystem,
       @input_port{depth_image} (ImageDepth32F, metres; 0/NaN/inf = no return),
       @input_port{X_WC} (abstract RigidTransform: camera optical frame in the world),
@@ -30,7 +33,7 @@ class FlexLoGSystem(LeafSystem):
         local score per region spliced into the image, else zeros)}
     """
 
-    def __init__(self, detector: FlexLoG, intrinsics: Intrinsics, seed: int = 0):
+    def __init__(self, detector, intrinsics: Intrinsics, seed: int = 0):
         super().__init__()
         self._detector = detector
         self._intrinsics = intrinsics
@@ -54,10 +57,12 @@ class FlexLoGSystem(LeafSystem):
         X_WC = self._X_WC_port.Eval(context).GetAsMatrix4()
         guidance: GuidanceRequest = (self._guidance_port.Eval(context) if self._guidance_port.HasValue(context)
                                      else Uniform())
-        rgb = (np.array(self._rgb_port.Eval(context).data, copy=False)[:, :, :3] if self._rgb_port.HasValue(context)
-               else None)
-        grasps = self._detector.detect(depth, self._intrinsics, guidance, X_WC=X_WC, seed=self._seed, rgb=rgb)
-        value.set_value((grasps, self._detector.last))
+        kwargs = {}
+        if isinstance(self._detector, FlexLoG) and self._rgb_port.HasValue(context):
+            kwargs["rgb"] = np.array(self._rgb_port.Eval(context).data, copy=False)[:, :, :3]
+        grasps = self._detector.detect(depth, self._intrinsics, guidance, X_WC=X_WC, seed=self._seed, **kwargs)
+        last = getattr(self._detector, "last", None)
+        value.set_value((grasps, last if isinstance(last, Detection) else Detection()))
 
     def _CalcGrasps(self, context, output):
         output.set_value(self._detection.Eval(context)[0])

@@ -1,0 +1,107 @@
+"""One function that builds the whole system into one Drake diagram: station + grasp detector block + pick-and-place
+controller. It is also the documented example of composing the blocks in your own diagram:
+
+    station  camera0.depth_image, camera0.X_WC, camera0.rgb_image --> detector (FlexLoGSystem) --> grasps_W
+    grasps_W, camera0.depth_image, camera0.X_WC, ur5e.state_estimated, gripper.state_measured --> controller
+    controller ur5e.position, gripper.position, gripper.force_limit --> station
+"""
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from pydrake.common.value import AbstractValue
+from pydrake.geometry import Meshcat
+from pydrake.systems.framework import Diagram, DiagramBuilder
+from pydrake.systems.primitives import ConstantValueSource
+
+from flexlog.baselines.antipodal import AntipodalDetector
+from flexlog.detector import FlexLoG
+from flexlog.geometry import Intrinsics
+from flexlog.guidance import GuidanceRequest, Heatmap, Uniform
+from flexlog.system import FlexLoGSystem
+from planning.pick import PickAndPlaceController, PickConfig
+from station.scenario import Scenario
+from station.scene import Scene
+from station.station import StationParts, make_station_with_parts
+
+DETECTORS = ("flexlog", "antipodal")
+
+
+@dataclass
+class PipelineConfig:
+    """What to build: the station's scenario, which grasp detector and guidance, and the pick settings."""
+
+    scenario: Scenario = field(default_factory=Scenario)
+    detector: str = "flexlog"
+    log_checkpoint: str = ""
+    heatmap_checkpoint: str = ""
+    guidance: str = "heatmap"  # uniform | heatmap (scene-level); target guidance comes through the port
+    pick: PickConfig = field(default_factory=PickConfig)
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.detector not in DETECTORS:
+            raise ValueError(f"PipelineConfig.detector must be one of {DETECTORS}, got {self.detector!r}")
+        if self.guidance not in ("uniform", "heatmap"):
+            raise ValueError(f"PipelineConfig.guidance must be 'uniform' or 'heatmap', got {self.guidance!r}")
+
+
+@dataclass
+class PipelineParts:
+    station: Diagram
+    station_parts: StationParts
+    detector: FlexLoGSystem
+    controller: PickAndPlaceController
+
+
+def make_detector(config: PipelineConfig):
+    if config.detector == "antipodal":
+        return AntipodalDetector()
+    if not config.log_checkpoint:
+        raise ValueError("the flexlog detector needs PipelineConfig.log_checkpoint (no shipped weights yet); "
+                         "or use detector: antipodal")
+    for path in (config.log_checkpoint, config.heatmap_checkpoint):
+        if path and not Path(path).is_file():
+            raise FileNotFoundError(f"checkpoint not found: {path}")
+    torch.set_num_threads(2)
+    return FlexLoG.from_checkpoint(config.log_checkpoint, config.heatmap_checkpoint or None)
+
+
+def default_guidance(config: PipelineConfig, detector) -> GuidanceRequest:
+    if config.guidance == "heatmap" and isinstance(detector, FlexLoG) and detector.heatmap_model is not None:
+        return Heatmap()
+    return Uniform()
+
+
+def build_pipeline(config: PipelineConfig, meshcat: Meshcat | None = None, scene: Scene | None = None,
+                   guidance: GuidanceRequest | None = None) -> tuple[Diagram, PipelineParts]:
+    """The whole pick-and-place system as one diagram (no free input ports)."""
+    scenario = config.scenario
+    builder = DiagramBuilder()
+    station, station_parts = make_station_with_parts(scenario, meshcat=meshcat, scene=scene)
+    builder.AddNamedSystem("station", station)
+    intrinsics = Intrinsics.from_matrix(scenario.camera.intrinsics(), scenario.camera.width, scenario.camera.height)
+    detector = make_detector(config)
+    flexlog = builder.AddNamedSystem("grasp_detector", FlexLoGSystem(detector, intrinsics, seed=config.seed))
+    cam = scenario.camera.name
+    builder.Connect(station.GetOutputPort(f"{cam}.depth_image"), flexlog.GetInputPort("depth_image"))
+    builder.Connect(station.GetOutputPort(f"{cam}.X_WC"), flexlog.GetInputPort("X_WC"))
+    builder.Connect(station.GetOutputPort(f"{cam}.rgb_image"), flexlog.GetInputPort("rgb_image"))
+    request = guidance if guidance is not None else default_guidance(config, detector)
+    source = builder.AddNamedSystem("guidance", ConstantValueSource(AbstractValue.Make(request)))
+    builder.Connect(source.get_output_port(), flexlog.GetInputPort("guidance"))
+    controller = builder.AddNamedSystem("controller", PickAndPlaceController(scenario, intrinsics, config.pick))
+    builder.Connect(flexlog.GetOutputPort("grasps_W"), controller.GetInputPort("grasps_W"))
+    builder.Connect(station.GetOutputPort(f"{cam}.depth_image"), controller.GetInputPort("depth_image"))
+    builder.Connect(station.GetOutputPort(f"{cam}.X_WC"), controller.GetInputPort("X_WC"))
+    builder.Connect(station.GetOutputPort("ur5e.state_estimated"), controller.GetInputPort("ur5e.state"))
+    builder.Connect(station.GetOutputPort("gripper.state_measured"), controller.GetInputPort("gripper.state"))
+    for name in ("ur5e.position", "gripper.position", "gripper.force_limit"):
+        builder.Connect(controller.GetOutputPort(name), station.GetInputPort(name))
+    builder.ExportOutput(controller.GetOutputPort("attempts"), "attempts")
+    builder.ExportOutput(controller.GetOutputPort("done"), "done")
+    builder.ExportOutput(station.GetOutputPort("body_poses"), "body_poses")
+    diagram = builder.Build()
+    diagram.set_name("pipeline")
+    return diagram, PipelineParts(station, station_parts, flexlog, controller)

@@ -1,0 +1,402 @@
+"""Grasp selection and the pick-and-place controller block.
+
+`select_and_plan(...)` walks the ranked grasps and keeps the first one whose pre-grasp, grasp and lift poses have
+IK solutions, are collision-free in the planning scene built from what the camera sees, and can be reached with an
+OMPL plan. `PickAndPlaceController` runs perceive -> select/plan -> approach -> close -> lift -> carry to the bin ->
+open -> home, driving the station's `ur5e.position` and `gripper.position` from its measured state, and reports
+each attempt on an output port. The controller judges a grasp by the gripper alone (jaws stopped on something, not
+closed on air); whether the object reached the bin is for the scorer, which may read the simulator.
+"""
+
+import copy
+import dataclasses
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydrake.common.value import AbstractValue, Value
+from pydrake.math import RigidTransform
+from pydrake.systems.framework import LeafSystem
+from pydrake.systems.sensors import ImageDepth32F
+from pydrake.trajectories import PiecewisePolynomial
+
+from flexlog.geometry import Intrinsics
+from flexlog.grasp import GraspSet
+from flexlog.gripper import check_grasps
+from planning.collision import CollisionConfig, PlanningScene, obstacle_boxes, points_from_depth
+from planning.ik import solve_grasp, solve_tool_pose
+from planning.ompl_planner import PlannerConfig, plan
+from planning.timing import TimingConfig, hold, retime
+from station import gripper_model, ur5e
+from station.scenario import UR5E_HOME, Scenario
+from station.station import X_WBIN
+
+R_WT_DOWN = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])  # tool pointing down
+
+
+@dataclass
+class PickConfig:
+    """Settings of grasp selection and execution."""
+
+    max_candidates: int = 20  # ranked grasps tried per attempt
+    pregrasp_distance: float = 0.08  # m back along the approach
+    lift_height: float = 0.15  # m straight up after closing
+    drop_height: float = 0.30  # m above the bin floor for the tool
+    close_width: float = 0.0  # commanded opening when closing
+    grip_force: float = 40.0  # N per jaw
+    open_width: float = 0.085
+    empty_width: float = 0.004  # an opening below this after closing means the jaws met: nothing held
+    close_time: float = 0.9  # s allowed for the jaws to close and squeeze
+    open_time: float = 0.6
+    settle_time: float = 0.3  # s to wait before perceiving
+    approach_speed: float = 0.15  # speed factor of the straight approach / lift
+    max_attempts: int = 10
+    collision: CollisionConfig = field(default_factory=CollisionConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    timing: TimingConfig = field(default_factory=TimingConfig)
+
+
+@dataclass
+class PickPlan:
+    grasp_index: int
+    X_WG: np.ndarray
+    width: float
+    q_pre: np.ndarray
+    q_grasp: np.ndarray
+    q_lift: np.ndarray
+    path_to_pre: np.ndarray
+    flipped: bool
+
+
+@dataclass
+class SelectionResult:
+    plan: PickPlan | None
+    reason: str
+    planning_time: float
+    tried: int
+    failures: dict[str, int] = field(default_factory=dict)
+
+
+def _offset_along(X: np.ndarray, d_world: np.ndarray) -> np.ndarray:
+    out = X.copy()
+    out[:3, 3] = X[:3, 3] + d_world
+    return out
+
+
+def _sweep_collides(grasps_W: GraspSet, i: int, points_W: np.ndarray, direction: np.ndarray, distance: float,
+                    step: float = 0.01) -> bool:
+    """Whether the gripper boxes of grasp i, moved from the grasp along `direction` up to `distance`, hit any
+    observed point (points between the jaws are the target, not a collision)."""
+    offsets = np.arange(0.0, distance + 1e-9, step)
+    sweep = grasps_W.take(np.full(len(offsets), i))
+    sweep.t = sweep.t + offsets[:, None] * direction
+    return bool(check_grasps(points_W, sweep, min_between=0).collides.any())
+
+
+def select_and_plan(grasps_W: GraspSet, q_now: np.ndarray, scene: PlanningScene, points_W: np.ndarray,
+                    config: PickConfig) -> SelectionResult:
+    """The first ranked grasp with reachable pre-grasp, grasp and lift poses, a collision-free pre-grasp in the
+    planning scene, an approach and lift that sweep the gripper through no observed point, and an OMPL plan to
+    the pre-grasp. The final approach is checked with the gripper boxes against the observed points rather than
+    with the planning scene, whose voxels include the target itself."""
+    start = time.perf_counter()
+    failures: dict[str, int] = {}
+
+    def fail(reason: str) -> None:
+        failures[reason] = failures.get(reason, 0) + 1
+
+    n = min(config.max_candidates, len(grasps_W))
+    for i in range(n):
+        X_WG = grasps_W.X[i]
+        depth = float(grasps_W.depth[i])
+        approach = X_WG[:3, 0]
+        X_pre = _offset_along(X_WG, -config.pregrasp_distance * approach)
+        X_lift = _offset_along(X_WG, np.array([0.0, 0.0, config.lift_height]))
+        ik_grasp = solve_grasp(X_WG, depth, q_now)
+        if not ik_grasp.ok:
+            fail("grasp unreachable")
+            continue
+        flip = np.diag([1.0, -1.0, -1.0, 1.0]) if ik_grasp.flipped else np.eye(4)
+        ik_pre = solve_grasp(X_pre @ flip, depth, ik_grasp.q, try_flipped=False)
+        ik_lift = solve_grasp(X_lift @ flip, depth, ik_grasp.q, try_flipped=False)
+        if not (ik_pre.ok and ik_lift.ok):
+            fail("pre-grasp or lift unreachable")
+            continue
+        if np.max(np.abs(ik_pre.q - ik_grasp.q)) > 1.0 or np.max(np.abs(ik_lift.q - ik_grasp.q)) > 1.0:
+            fail("pre-grasp or lift needs another arm configuration")
+            continue
+        if not scene.is_valid(ik_pre.q):
+            fail("pre-grasp in collision")
+            continue
+        if _sweep_collides(grasps_W, i, points_W, -approach, config.pregrasp_distance) or _sweep_collides(
+                grasps_W, i, points_W, np.array([0.0, 0.0, 1.0]), config.lift_height):
+            fail("approach or lift sweeps the gripper through observed points")
+            continue
+        result = plan(q_now, [ik_pre.q], scene.is_valid, scene.edge_valid, ur5e.Q_LOWER, ur5e.Q_UPPER,
+                      config.planner)
+        if not result.ok:
+            fail(f"planning: {result.reason}")
+            continue
+        return SelectionResult(PickPlan(i, X_WG, float(grasps_W.width[i]), ik_pre.q, ik_grasp.q, ik_lift.q,
+                                        result.path, ik_grasp.flipped), "", time.perf_counter() - start, i + 1,
+                               failures)
+    reason = "no grasp found" if len(grasps_W) == 0 else (
+        "no feasible grasp: " + ", ".join(f"{k} x{v}" for k, v in sorted(failures.items())))
+    return SelectionResult(None, reason, time.perf_counter() - start, n, failures)
+
+
+@dataclass
+class AttemptReport:
+    """One pick attempt as the controller saw it."""
+
+    attempt: int
+    outcome: str  # "released" (the object was carried to the bin and dropped) or "failed"
+    reason: str = ""
+    grasp: list[float] = field(default_factory=list)  # the 17-float GraspNet row of the chosen grasp (world)
+    grasp_width_measured: float = float("nan")
+    planning_time: float = 0.0
+    detection_time: float = 0.0
+    start_time: float = 0.0
+    end_time: float = 0.0
+    candidates_tried: int = 0
+
+
+@dataclass
+class _Mode:
+    """The controller's abstract state."""
+
+    phase: str = "settle"
+    phase_start: float = 0.0
+    trajectory: PiecewisePolynomial | None = None
+    trajectory_start: float = 0.0
+    q_hold: np.ndarray = field(default_factory=lambda: np.array(UR5E_HOME))
+    width_cmd: float = 0.085
+    attempt: int = 0
+    plan: PickPlan | None = None
+    current: AttemptReport | None = None
+    reports: list[AttemptReport] = field(default_factory=list)
+    obstacles: np.ndarray | None = None
+    points: np.ndarray | None = None
+    failures_in_a_row: int = 0
+
+
+class PickAndPlaceController(LeafSystem):
+    """Perceive, plan and execute pick-and-place attempts, one after the other.
+
+    @system{PickAndPlaceController,
+      @input_port{ur5e.state} (12: measured q, v),
+      @input_port{gripper.state} (2: measured opening and its rate),
+      @input_port{grasps_W} (abstract GraspSet, world frame, ranked),
+      @input_port{depth_image} (ImageDepth32F, for obstacles from the observed cloud),
+      @input_port{X_WC} (abstract RigidTransform),
+      @output_port{ur5e.position} (6), @output_port{gripper.position} (1), @output_port{gripper.force_limit} (1),
+      @output_port{attempts} (abstract list[AttemptReport]), @output_port{done} (1: 1 when finished)}
+    """
+
+    def __init__(self, scenario: Scenario, intrinsics: Intrinsics, config: PickConfig | None = None,
+                 period: float = 0.02):
+        super().__init__()
+        self._scenario = scenario
+        self._intrinsics = intrinsics
+        self._config = config or PickConfig()
+        self._q_home = np.asarray(scenario.robot.q0, dtype=float)
+        self._arm_state = self.DeclareVectorInputPort("ur5e.state", 12)
+        self._gripper_state = self.DeclareVectorInputPort("gripper.state", 2)
+        self._grasps = self.DeclareAbstractInputPort("grasps_W", AbstractValue.Make(GraspSet.empty("W")))
+        self._depth = self.DeclareAbstractInputPort(
+            "depth_image", Value(ImageDepth32F(intrinsics.width, intrinsics.height)))
+        self._X_WC = self.DeclareAbstractInputPort("X_WC", Value(RigidTransform()))
+        self._mode = self.DeclareAbstractState(AbstractValue.Make(_Mode(q_hold=self._q_home.copy())))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._Update)
+        self.DeclareVectorOutputPort("ur5e.position", 6, self._CalcArm, prerequisites_of_calc={
+            self.abstract_state_ticket(self._mode), self.time_ticket()})
+        self.DeclareVectorOutputPort("gripper.position", 1, self._CalcGripper,
+                                     prerequisites_of_calc={self.abstract_state_ticket(self._mode)})
+        self.DeclareVectorOutputPort("gripper.force_limit", 1,
+                                     lambda context, out: out.SetFromVector([self._config.grip_force]),
+                                     prerequisites_of_calc={self.nothing_ticket()})
+        self.DeclareAbstractOutputPort("attempts", lambda: AbstractValue.Make([]), self._CalcAttempts,
+                                       prerequisites_of_calc={self.abstract_state_ticket(self._mode)})
+        self.DeclareVectorOutputPort("done", 1, self._CalcDone,
+                                     prerequisites_of_calc={self.abstract_state_ticket(self._mode)})
+        self._bin_q = None
+
+    # ---- outputs ------------------------------------------------------------------------------------------
+    def _CalcArm(self, context, output):
+        mode: _Mode = context.get_abstract_state(self._mode).get_value()
+        if mode.trajectory is not None:
+            t = min(max(context.get_time() - mode.trajectory_start, 0.0), mode.trajectory.end_time())
+            output.SetFromVector(mode.trajectory.value(t).ravel())
+        else:
+            output.SetFromVector(mode.q_hold)
+
+    def _CalcGripper(self, context, output):
+        output.SetFromVector([context.get_abstract_state(self._mode).get_value().width_cmd])
+
+    def _CalcAttempts(self, context, output):
+        output.set_value(list(context.get_abstract_state(self._mode).get_value().reports))
+
+    def _CalcDone(self, context, output):
+        output.SetFromVector([1.0 if context.get_abstract_state(self._mode).get_value().phase == "done" else 0.0])
+
+    # ---- the state machine ---------------------------------------------------------------------------------
+    def _Update(self, context, state):
+        mode: _Mode = dataclasses.replace(context.get_abstract_state(self._mode).get_value())
+        mode.reports = list(mode.reports)
+        t = context.get_time()
+        width = float(self._gripper_state.Eval(context)[0])
+        elapsed = t - mode.phase_start
+        cfg = self._config
+
+        def start(phase: str, trajectory: PiecewisePolynomial | None = None) -> None:
+            mode.phase, mode.phase_start = phase, t
+            if trajectory is not None:
+                mode.trajectory, mode.trajectory_start = trajectory, t
+                mode.q_hold = trajectory.value(trajectory.end_time()).ravel()
+
+        def trajectory_done() -> bool:
+            return mode.trajectory is None or t - mode.trajectory_start >= mode.trajectory.end_time() + 0.1
+
+        def finish(outcome: str, reason: str = "") -> None:
+            report = mode.current or AttemptReport(attempt=mode.attempt)
+            report.outcome, report.reason, report.end_time = outcome, reason, t
+            mode.reports.append(report)
+            mode.current, mode.plan = None, None
+            mode.failures_in_a_row = 0 if outcome == "released" else mode.failures_in_a_row + 1
+            mode.attempt += 1
+
+        def go_home_then(next_phase: str) -> None:
+            traj = self._plan_joint_move(q_cmd(), self._q_home, mode.obstacles, attached=None)
+            start(next_phase, traj if traj is not None else self._straight(q_cmd(), self._q_home))
+
+        def q_cmd() -> np.ndarray:
+            return np.asarray(mode.q_hold, dtype=float)
+
+        phase = mode.phase
+        if phase == "settle":
+            if elapsed >= cfg.settle_time:
+                start("perceive")
+        elif phase == "perceive":
+            if mode.attempt >= cfg.max_attempts:
+                start("done")
+            else:
+                self._perceive_and_plan(context, mode, q_cmd(), t)
+                if mode.plan is None:
+                    finish("failed", mode.current.reason if mode.current else "no grasp found")
+                    start("settle")
+                else:
+                    approach = self._straight_segments([mode.plan.q_pre, mode.plan.q_grasp], cfg.approach_speed)
+                    to_pre = retime(mode.plan.path_to_pre, cfg.timing)
+                    start("approach", _concatenate([to_pre.trajectory, approach]))
+        elif phase == "approach":
+            if trajectory_done():
+                mode.width_cmd = cfg.close_width
+                start("close")
+        elif phase == "close":
+            if elapsed >= cfg.close_time:
+                mode.current.grasp_width_measured = width
+                if width < cfg.empty_width:
+                    mode.width_cmd = cfg.open_width
+                    finish("failed", "empty grasp: the jaws closed on nothing")
+                    go_home_then("return")
+                else:
+                    start("lift", self._straight_segments([mode.plan.q_grasp, mode.plan.q_lift], cfg.approach_speed))
+        elif phase == "lift":
+            if trajectory_done():
+                if width < cfg.empty_width:
+                    mode.width_cmd = cfg.open_width
+                    finish("failed", "grasp slipped while lifting")
+                    go_home_then("return")
+                else:
+                    q_bin = self._bin_configuration(q_cmd())
+                    attached = self._attached_points(mode)
+                    traj = None if q_bin is None else self._plan_joint_move(q_cmd(), q_bin, mode.obstacles, attached)
+                    if traj is None:
+                        mode.width_cmd = cfg.open_width
+                        finish("failed", "carry to the bin: no collision-free plan")
+                        go_home_then("return")
+                    else:
+                        start("carry", traj)
+        elif phase == "carry":
+            if trajectory_done():
+                mode.width_cmd = cfg.open_width
+                start("release")
+        elif phase == "release":
+            if elapsed >= cfg.open_time:
+                finish("released")
+                go_home_then("return")
+        elif phase == "return":
+            if trajectory_done():
+                mode.width_cmd = cfg.open_width
+                start("settle")
+        state.get_mutable_abstract_state(self._mode).set_value(mode)
+
+    # ---- helpers -------------------------------------------------------------------------------------------
+    def _perceive_and_plan(self, context, mode: _Mode, q_now: np.ndarray, t: float) -> None:
+        cfg = self._config
+        t0 = time.perf_counter()
+        grasps: GraspSet = self._grasps.Eval(context)  # evaluating runs the detector (cached per input)
+        detection_time = time.perf_counter() - t0
+        depth = np.array(self._depth.Eval(context).data, copy=False)[:, :, 0]
+        X_WC = self._X_WC.Eval(context).GetAsMatrix4()
+        points_W = points_from_depth(depth, self._intrinsics, X_WC)
+        obstacles = obstacle_boxes(points_W, cfg.collision)
+        mode.points, mode.obstacles = points_W, obstacles
+        scene = PlanningScene.build(self._scenario, obstacles, cfg.collision.voxel, config=cfg.collision)
+        selection = select_and_plan(grasps, q_now, scene, points_W, cfg)
+        mode.current = AttemptReport(attempt=mode.attempt, outcome="", reason=selection.reason,
+                                     planning_time=selection.planning_time, detection_time=detection_time,
+                                     start_time=t, candidates_tried=selection.tried)
+        mode.plan = selection.plan
+        if selection.plan is not None:
+            mode.current.grasp = [float(v) for v in grasps.take([selection.plan.grasp_index]).to_rows()[0]]
+
+    def _attached_points(self, mode: _Mode):
+        """The observed points of the grasped object, in the tool frame T at the grasp."""
+        p = mode.plan
+        near = np.linalg.norm(mode.points - p.X_WG[:3, 3], axis=1) < p.width / 2 + 0.02
+        pts = mode.points[near & (mode.points[:, 2] > 0.005)]
+        if len(pts) == 0:
+            return None
+        X_WT = p.X_WG @ np.linalg.inv(gripper_model.X_TG(0.02))
+        return (pts - X_WT[:3, 3]) @ X_WT[:3, :3]
+
+    def _bin_configuration(self, q_ref: np.ndarray):
+        X_WT = np.eye(4)
+        X_WT[:3, :3] = R_WT_DOWN
+        X_WT[:3, 3] = X_WBIN.translation() + np.array([0.0, 0.0, self._config.drop_height])
+        result = solve_tool_pose(X_WT, q_ref)
+        return result.q if result.ok else None
+
+    def _plan_joint_move(self, q_from, q_to, obstacles, attached):
+        cfg = self._config
+        scene = PlanningScene.build(self._scenario, obstacles if obstacles is not None else np.zeros((0, 3)),
+                                    cfg.collision.voxel, attached=(attached, 0.01) if attached is not None else None,
+                                    config=cfg.collision)
+        result = plan(q_from, [q_to], scene.is_valid, scene.edge_valid, ur5e.Q_LOWER, ur5e.Q_UPPER, cfg.planner)
+        if not result.ok:
+            return None
+        timed = retime(result.path, cfg.timing)
+        return timed.trajectory if timed.ok else None
+
+    def _straight(self, q_from, q_to):
+        return self._straight_segments([q_from, q_to], self._config.timing.speed_factor)
+
+    def _straight_segments(self, waypoints, speed_factor):
+        timed = retime(np.asarray(waypoints), dataclasses.replace(self._config.timing, speed_factor=speed_factor))
+        return timed.trajectory if timed.ok else hold(waypoints[-1], 0.1)
+
+
+def _concatenate(trajectories: list[PiecewisePolynomial]) -> PiecewisePolynomial:
+    """Plays the trajectories one after the other (each starts where the previous ended)."""
+    out = None
+    for traj in trajectories:
+        if traj is None:
+            continue
+        piece = copy.deepcopy(traj)
+        if out is None:
+            out = piece
+            continue
+        piece.shiftRight(out.end_time() - piece.start_time())
+        out.ConcatenateInTime(piece)
+    return out

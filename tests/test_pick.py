@@ -1,0 +1,42 @@
+"""One full pick of a single box in the station: perceive, plan, approach, close, lift, carry, drop in the bin."""
+
+import numpy as np
+import pytest
+import trimesh
+from pydrake.systems.analysis import Simulator
+
+from experiments.pipeline import PipelineConfig, build_pipeline
+from planning.pick import PickConfig
+from station.scenario import load_scenario
+from station.scene import Scene, SceneObject
+from station.station import BIN_INNER, X_WBIN
+
+
+def in_bin(p_W: np.ndarray) -> bool:
+    c = X_WBIN.translation()
+    return bool(abs(p_W[0] - c[0]) < BIN_INNER[0] / 2 and abs(p_W[1] - c[1]) < BIN_INNER[1] / 2
+                and 0.0 < p_W[2] < BIN_INNER[2] + 0.05)
+
+
+@pytest.mark.slow
+def test_single_box_ends_in_the_bin(tmp_path):
+    box = tmp_path / "box.obj"
+    trimesh.creation.box(extents=[0.05, 0.04, 0.06]).export(box)
+    scene = Scene(objects=[SceneObject(name="user/box", mesh_file=str(box), mesh_density=800.0,
+                                       translation=[0.5, 0.05, 0.03])], settled=True)
+    config = PipelineConfig(scenario=load_scenario("empty"), detector="antipodal",
+                            pick=PickConfig(max_attempts=1))
+    diagram, parts = build_pipeline(config, scene=scene)
+    simulator = Simulator(diagram)
+    context = simulator.get_mutable_context()
+    done = diagram.GetOutputPort("done")
+    t = 0.0
+    while t < 25.0 and done.Eval(context)[0] < 0.5:
+        t += 0.5
+        simulator.AdvanceTo(t)
+    reports = diagram.GetOutputPort("attempts").Eval(context)
+    assert len(reports) == 1, reports
+    assert reports[0].outcome == "released", reports[0].reason
+    plant = parts.station_parts.plant
+    p_W = plant.EvalBodyPoseInWorld(plant.GetMyContextFromRoot(context), parts.station_parts.object_bodies[0])
+    assert in_bin(p_W.translation()), f"box ended at {p_W.translation()}"
