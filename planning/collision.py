@@ -49,6 +49,7 @@ from pydrake.geometry import Box
 from pydrake.math import RigidTransform
 from pydrake.multibody.plant import CoulombFriction, MultibodyPlant
 from pydrake.multibody.tree import ModelInstanceIndex
+from pydrake.common import Parallelism
 from pydrake.planning import CollisionCheckerParams, RobotDiagramBuilder, SceneGraphCollisionChecker
 
 from flexlog.geometry import Intrinsics, depth_to_points, transform_points
@@ -400,6 +401,8 @@ class PlanningScene:
         params.edge_step_size = config.edge_step
         params.env_collision_padding = config.padding
         params.self_collision_padding = 0.0
+        # The planner queries from one thread; one context avoids per-build allocation (and its log lines).
+        params.implicit_context_parallelism = Parallelism(1)
         checker = SceneGraphCollisionChecker(params)
         return cls(diagram, checker, arm, gripper, config, len(obstacles), num_boxes, num_attached, width,
                    time.perf_counter() - start)

@@ -3,60 +3,60 @@
     detector = AntipodalDetector()
     grasps_W = detector.detect(depth, intrinsics, X_WC=X_WC)   # ranked GraspSet; detector.last_timings per stage
 
-The classic hand-written sampler (as in the MIT manipulation course's clutter clearing: sample a point, close the
-jaws along its normal, turn the gripper about that axis, reject collisions, score antipodality), adapted to what a
-single depth image shows. Geometry is in the camera frame C (x right, y down, z forward, metres); every random
-choice comes from `seed`.
+The classic hand-written sampler (as in the MIT manipulation course's clutter clearing: sample points on the
+objects, close the jaws across them, turn the gripper about the closing axis, reject collisions, score
+antipodality), made to work on what one oblique depth image of a pile on a table shows. Geometry is computed in
+the camera frame C (x right, y down, z forward, metres) and in a table frame T fitted to the image (below); every
+random choice comes from `seed`. Nothing but the depth image (and the intrinsics) is used: no labels, no poses.
 
 1. Cloud. An edge-preserving mean over (2 `smoothing_px` + 1)^2 valid pixels takes the sensor noise off surfaces
    (a pixel keeps its raw depth where the mean differs by more than `smoothing_tolerance`, i.e. at depth jumps).
    The smoothed pixels are back-projected and averaged per `voxel` cube.
-2. Occluding contours. A pixel lies on one when, in at least two of the 8 image directions, the first two valid
-   pixels within `contour_search_px` (+1) steps are farther by more than `contour_jump` (or none is valid: a hole,
-   a stereo shadow), and no direction's first valid pixel is nearer by that much (that drops the background side
-   of a jump and flying pixels). There the surface turns away from the camera: the normal is perpendicular to the
-   viewing ray and points, in the image, to the far side. Contour pixels are voxelised on their own; where the
-   contour is locally straight the normal is ray x (contour tangent), else the mean far-side direction. The hidden
-   face behind a contour may turn further away, so a contour normal is taken as "n tilted away from the camera by
-   any angle in [0, 90 deg]", the tilt that best fits the grasp counting.
-3. Normals. PCA over the voxel neighbours within `normal_radius` (at most `normal_knn`), oriented toward the camera,
-   for the voxels that a quick normal from the depth gradient calls steep or uncertain (the others face the camera
-   and cannot be contacts, step 4).
-4. Contact candidates. One view sees both contacts of an antipodal grasp only where the normals are nearly
-   perpendicular to the viewing ray (two opposite normals cannot both face the camera): the contour points and the
-   voxels with |n . ray| <= `max_normal_view_cos`. A bare table seen from above has none.
-5. Seeds: `n_samples` candidates drawn without replacement (with target-oriented guidance, only those on the
-   target mask).
-6. Partner. The jaw closes along y = -n (against the seed's normal). Partner candidates lie ahead along y, at most
-   max_width - 2 width_margin away, and the line between the two contacts lies inside both friction cones
-   (half-angle `max_contact_angle`); of those met first along y (within `partner_cluster`), the most antipodal.
-   (A cylinder around y would miss most partners in one view: a hidden face is seen only at its contour, off the
-   axis.)
-7. Closing axis and support. The axis starts as the mean of the two opposite normals (or a seen face's normal when
-   the other side is a contour), then is fitted to the supporting contacts of both sides (candidates in each
-   contact's plane whose normals oppose the jaw, near the contacts): the direction of least spread of the pooled
-   within-side covariance, or, when the supports are two parallel lines (two contour edges), the step between
-   them made perpendicular to the lines. distance = the step between the sides' planes along the axis. The pair's
-   centre c (the contacts' midpoint) slides along the finger-height axis to the middle of the stretch supported on
-   both sides; support = the smaller side's share of a fully covered finger pad there (keeps grasps off corners and
-   edge ends). antipodal = min over both contacts of cos(axis, normal), 1 = perfect, >= cos(max_contact_angle) (the
-   grasp holds for friction >= tan(acos(antipodal))). Pairs within 2 voxels and 15 deg of a better one are dropped.
-8. Approaches. `n_angles` approach directions x perpendicular to y (rotations about y, starting from the one
-   closest to the viewing ray), kept when x . ray >= cos(max_approach_angle): the gripper comes from the camera
-   side. The origin moves back along -x to the observed point nearest the camera between the jaws (at most
-   `max_front_offset`; GraspNet puts the origin on the visible surface); the fingertips reach each of `depths` past
-   the contacts (GraspNet depth = that offset + the reach). width = distance, widened to the voxels between the
-   jaws up to half a voxel beyond the contacts (ragged edges), + 2 `width_margin`; wider than `max_width` is
-   dropped, narrower than `min_width` widened.
-9. Score = antipodal x support x ((1 - approach_weight) + approach_weight x (x . ray)).
-10. Collisions, with the GraspNet gripper boxes of `flexlog.gripper`: first every candidate against the voxels,
-   boxes grown by `collision_clearance` (`check_grasps`; also rejects grasps with fewer than `min_points_between`
-   voxels between the fingers), then, inside the NMS walk, each grasp that would be kept against every observed
-   pixel of the raw depth image under it. With target-oriented guidance, only origins that project into the target
-   mask. Greedy NMS (GraspNet's 3 cm / 30 deg) and the `max_grasps` best.
+2. Table. The dominant plane of the voxels (RANSAC, `plane_iterations` hypotheses from three voxels each,
+   inliers within `plane_threshold`, refitted by least squares), its normal n turned toward the camera. T has
+   axes (e1, e2, n) with e1 the camera's x axis in the plane; height = distance above the plane. Without such a
+   plane (it must hold `min_plane_share` of the voxels) the heights are measured toward the camera from the
+   farthest voxel (the image itself is the height map).
+3. Objects. Voxels higher than `min_object_height` are grouped into connected clusters (`cluster_link` cells,
+   26-neighbours). Clusters wider than `max_cluster_width` across (the smaller principal extent of their
+   footprint) or rising above `max_cluster_height` are fixtures, not things to pick (a bin, the robot's base);
+   clusters of fewer than `min_cluster_voxels` are specks of noise. Seeds are drawn on the remaining voxels.
+4. Height map. The pixels' heights rasterised into `cell` squares of the table plane (the highest point per
+   cell), small holes filled from their lowest known neighbours, unseen cells at table height, cells that the
+   camera does not see at all (outside the image) blocked. Its gradient (Gaussian-smoothed, one cell) points
+   uphill, across the footprint's outline: the outward normal of a side face is minus the gradient there.
+5. Seeds: at most `n_samples` object voxels, at most one per `seed_spacing` square of the table plane (spread
+   evenly over all objects, large ones do not take every seed), in random order; with target-oriented guidance
+   only voxels on the target mask.
+6. Chords. Through each seed, `n_angles` closing directions y (a half turn in the table plane) and a top-down
+   approach x = -n. The height profile along y through the seed (the highest of a few parallel lines across the
+   finger height) gives the cross-section the jaws would close on: the run of the profile above a level around
+   the seed is the object's chord, its middle the grasp centre. The origin height h (where the jaws meet the
+   object) is the chord's mid height, kept at least `finger_clearance` + depth above what lies under the fingers
+   (the deepest of `depths` that fits), at most 2 cm - `palm_clearance` below the top (the palm sits 2 cm behind
+   the origin) and below the seed. The chord at h gives the contacts; width = chord + 2 `width_margin`
+   (at most `max_width`, at least `min_width`); the fingers' columns beside the chord must be clear down to
+   their tips.
+7. Antipodal quality. At each contact, the surface normal: the PCA normal (`normal_radius`, at most
+   `normal_knn` neighbours) of the observed voxels there when the camera sees that side, else the height
+   map's outline normal (a wall hidden behind the object is taken as vertical). antipodal = min over both
+   contacts of cos(normal, closing line), kept when >= cos(`max_contact_angle`) (the grasp holds for friction
+   >= tan(acos(antipodal))).
+8. Approaches. The top-down grasp and its copies turned about the closing axis by each of `tilts` (other
+   approaches into the same contacts, for clutter around the object); kept when the approach comes from the
+   camera side, x . ray >= cos(`max_approach_angle`).
+9. Score = antipodal x ((1 - approach_weight) + approach_weight cos(tilt)) x (0.8 + 0.2 depth / max(depths))
+   x clearance, where clearance (in (0.5, 1]) prefers fingers with room beside them.
+10. Collisions, with the GraspNet gripper boxes of `flexlog.gripper`: every candidate against the voxels, boxes
+   grown by `collision_clearance` (`check_grasps`; also rejects grasps with fewer than `min_points_between` voxels
+   between the fingers) and against the fitted table plane; then, inside the NMS walk, each grasp that would be
+   kept against every observed pixel of the raw depth image under it. With target-oriented guidance, only
+   origins that project into the target mask. Greedy NMS (GraspNet's 3 cm / 30 deg) and the `max_grasps` best.
 
-Not modelled: occluded space (a finger may go where the camera cannot see), contacts on faces neither seen edge-on
-nor on a contour, and the friction coefficient itself (the score is the cone angle).
+Not modelled: occluded space (a finger may go where the camera cannot see; behind an object the table is
+assumed), overhangs (the height map is 2.5-D: a flared bowl's wall below its rim is invisible from above), side
+approaches and grasps whose closing axis is not parallel to the table, and the friction coefficient itself (the
+score is the cone angle).
 """
 
 import dataclasses
@@ -69,40 +69,52 @@ from scipy.spatial import cKDTree
 
 from flexlog.geometry import DepthError, Intrinsics, check_depth, project, valid_depth_mask
 from flexlog.grasp import DEFAULT_HEIGHT, GraspSet, rotation_angle_between
-from flexlog.gripper import GripperModel, check_grasps, gripper_boxes
+from flexlog.gripper import GripperModel, check_grasps, collides_with_plane, gripper_boxes
 from flexlog.guidance import GuidanceRequest, Heatmap, Uniform, select_centres
 
-_DIRECTIONS = ((1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1))  # (du, dv) image steps
-_OUTSIDE = -1.0  # depth sentinel for pixels beyond the image border (never a contour's far side)
-_PAIR_ANGLE = float(np.deg2rad(15.0))  # contact pairs closer than 2 voxels and this are one pair
+_DEBUG = None  # TEMP
+_SLAB_LINES = 5
+_BULGE = 0.015  # the fingers' run may reach this far (m) past a contact (the object widening below the contacts)
+_SLOPE_RISE = 0.005  # height step (m) over which a contact's surface slope is measured  # parallel profile lines across the finger height
+_STEEP = 0.7  # an observed normal this far from the table normal (|cos|) is a side face's
+_PALM_BACK = 0.02  # the palm starts this far behind the grasp origin (GraspNet's gripper, GripperModel.back)
 
 
 @dataclass
 class AntipodalConfig:
     """Settings of the antipodal sampler (SI units: metres, radians). See the module docstring for the algorithm."""
 
-    n_samples: int = 300  # seed points per detection
+    n_samples: int = 800  # seed points per detection
     voxel: float = 0.004  # voxel edge of the downsampled cloud
-    normal_radius: float = 0.01  # PCA neighbourhood radius
+    seed_spacing: float = 0.006  # at most one seed per square of this edge in the table plane
+    cell: float = 0.0025  # height-map cell edge
+    normal_radius: float = 0.01  # PCA neighbourhood radius of the contact normals
     normal_knn: int = 30  # at most this many neighbours per normal
-    n_angles: int = 12  # approach directions swept about the closing axis (full turn)
-    depths: list[float] = field(default_factory=lambda: [0.01, 0.02, 0.03])  # fingertip reach past the contacts
+    n_angles: int = 12  # closing directions over a half turn in the table plane
+    tilts: list[float] = field(default_factory=lambda: [0.0, 0.55, -0.55, 1.05, -1.05])  # approach turns (rad)
+    # about the closing axis, away from top-down
+    depths: list[float] = field(default_factory=lambda: [0.01, 0.02, 0.03])  # fingertip reach past the origin
     min_width: float = 0.01
     max_width: float = 0.085  # the 2F-85's stroke
     width_margin: float = 0.003  # clearance added on each side of the contacts
-    partner_cluster: float = 0.01  # candidates this far past the first partner still compete on antipodality
-    max_contact_angle: float = float(np.deg2rad(30.0))  # contact normals within this of the closing line
-    max_normal_view_cos: float = 0.5  # contact candidates: |normal . viewing ray| <= this
+    max_contact_angle: float = float(np.deg2rad(47.0))  # contact normals within this of the closing line
     max_approach_angle: float = float(np.deg2rad(75.0))  # approach within this of the viewing ray
-    approach_weight: float = 0.2  # score factor (1 - a) + a (x . ray): a small preference for head-on approaches
-    max_front_offset: float = 0.04  # how far the origin may move back from the contacts toward the camera
+    approach_weight: float = 0.2  # score factor (1 - a) + a cos(tilt): a small preference for top-down
+    plane_threshold: float = 0.006  # RANSAC inlier distance of the table plane
+    plane_iterations: int = 100
+    min_plane_share: float = 0.1  # the plane must hold this share of the voxels
+    min_object_height: float = 0.008  # voxels higher than this above the table belong to objects
+    cluster_link: float = 0.012  # cell edge of the object clustering grid
+    min_cluster_voxels: int = 15  # smaller clusters are noise
+    max_cluster_width: float = 0.33  # wider clusters (smaller principal extent) are fixtures such as a bin
+    max_cluster_height: float = 0.18  # taller clusters are fixtures such as the robot's base
+    finger_clearance: float = 0.003  # fingertips stay this far above what lies under them
+    palm_clearance: float = 0.003  # the palm stays this far above the top between the fingers
     smoothing_px: int = 2  # edge-preserving mean over (2 s + 1)^2 valid pixels before anything else (0 = off)
     smoothing_tolerance: float = 0.006  # ... applied where the mean differs from the pixel by at most this
-    contour_jump: float = 0.01  # depth step that makes an occluding contour
-    contour_search_px: int = 3  # pixels looked along each direction (bridges holes at edges)
     min_points_between: int = 5  # fewer voxel points between the fingers = an empty grasp
-    collision_clearance: float = 0.002  # the boxes are checked grown by this (fingertips, outer faces, height,
-    # palm back), since voxel centroids stand for points up to half a voxel away
+    collision_clearance: float = 0.002  # voxel check: the boxes grown by this (outer faces, height, palm back),
+    # since voxel centroids stand for points up to half a voxel away
     nms_distance: float = 0.03
     nms_angle: float = float(np.deg2rad(30.0))
 
@@ -120,35 +132,42 @@ class AntipodalConfig:
             value = getattr(self, name)
             return isinstance(value, int | float) and not isinstance(value, bool) and bool(np.isfinite(value))
 
-        for name in ("n_samples", "normal_knn", "n_angles", "contour_search_px"):
+        def integer(name: str) -> bool:
             value = getattr(self, name)
-            check(name, isinstance(value, int) and not isinstance(value, bool) and value >= 1, "an integer >= 1")
+            return isinstance(value, int) and not isinstance(value, bool)
+
+        for name in ("n_samples", "normal_knn", "n_angles", "plane_iterations", "min_cluster_voxels"):
+            check(name, integer(name) and getattr(self, name) >= 1, "an integer >= 1")
         check("normal_knn", self.normal_knn >= 3, ">= 3 (a plane needs three points)")
-        check("contour_search_px", self.contour_search_px <= 20, "in [1, 20] (pixels)")
-        check("smoothing_px", isinstance(self.smoothing_px, int) and not isinstance(self.smoothing_px, bool)
-              and 0 <= self.smoothing_px <= 10, "an integer in [0, 10] (pixels)")
-        check("min_points_between", isinstance(self.min_points_between, int) and self.min_points_between >= 0,
-              "an integer >= 0")
-        for name in ("voxel", "normal_radius", "min_width", "max_width", "contour_jump",
-                     "nms_distance"):
+        check("smoothing_px", integer("smoothing_px") and 0 <= self.smoothing_px <= 10, "an integer in [0, 10] (pixels)")
+        check("min_points_between", integer("min_points_between") and self.min_points_between >= 0, "an integer >= 0")
+        for name in ("voxel", "seed_spacing", "cell", "normal_radius", "min_width", "max_width", "nms_distance",
+                     "plane_threshold", "min_object_height", "cluster_link", "max_cluster_width",
+                     "max_cluster_height"):
             check(name, finite(name) and getattr(self, name) > 0, "> 0 (metres)")
+        check("cell", self.cell <= 0.02, "<= 0.02 m (a height-map cell)")
         check("max_width", self.max_width > self.min_width, "> min_width")
-        for name in ("width_margin", "partner_cluster", "max_front_offset", "smoothing_tolerance",
-                     "collision_clearance"):
+        for name in ("width_margin", "smoothing_tolerance", "collision_clearance", "finger_clearance",
+                     "palm_clearance"):
             check(name, finite(name) and getattr(self, name) >= 0, ">= 0 (metres)")
         check("width_margin", self.min_width + 2 * self.width_margin < self.max_width,
               "small enough that min_width + 2 x width_margin < max_width")
+        check("palm_clearance", self.palm_clearance < _PALM_BACK, f"< {_PALM_BACK} m (the palm's distance)")
         depths = self.depths
         check("depths", isinstance(depths, list | tuple) and len(depths) > 0
               and all(isinstance(d, int | float) and np.isfinite(d) and 0 < d <= 0.1 for d in depths),
               "a non-empty list of depths in (0, 0.1] m")
+        tilts = self.tilts
+        check("tilts", isinstance(tilts, list | tuple) and len(tilts) > 0
+              and all(isinstance(b, int | float) and np.isfinite(b) and abs(b) < np.pi / 2 for b in tilts),
+              "a non-empty list of angles in (-pi/2, pi/2) rad")
         check("max_contact_angle", finite("max_contact_angle") and 0 < self.max_contact_angle < np.pi / 2,
               "in (0, pi/2) rad")
         check("max_approach_angle", finite("max_approach_angle") and 0 <= self.max_approach_angle <= np.pi / 2,
               "in [0, pi/2] rad")
         check("nms_angle", finite("nms_angle") and 0 <= self.nms_angle <= np.pi, "in [0, pi] rad")
-        check("max_normal_view_cos", finite("max_normal_view_cos") and 0 < self.max_normal_view_cos <= 1, "in (0, 1]")
         check("approach_weight", finite("approach_weight") and 0 <= self.approach_weight <= 1, "in [0, 1]")
+        check("min_plane_share", finite("min_plane_share") and 0 < self.min_plane_share <= 1, "in (0, 1]")
 
 
 class AntipodalDetector:
@@ -209,26 +228,27 @@ class AntipodalDetector:
         raw = depth
         if cfg.smoothing_px > 0:
             depth = _smooth_depth(depth, valid, cfg.smoothing_px, cfg.smoothing_tolerance)
-        cloud = _Cloud(depth, valid, intrinsics, cfg, target_mask)
-        lap("cloud")
-        contacts = cloud.contacts(cfg)
-        lap("normals")
         rng = np.random.default_rng(seed)
-        eligible = np.flatnonzero(contacts.in_target)
+        scene = _Scene(depth, valid, intrinsics, cfg, rng)
+        lap("cloud")
+        eligible = scene.find_objects(cfg)
+        if target_mask is not None:
+            eligible &= scene.voxel_share(target_mask) >= 0.5
+        eligible = np.flatnonzero(eligible)
         if len(eligible) == 0:
-            lap("sampling")
-            return finish(GraspSet.empty(frame), target_reason or ("no contact candidate (no surface seen edge-on)"
-                          if target_mask is None else "no contact candidate on the target"))
-        seeds = rng.choice(eligible, size=min(cfg.n_samples, len(eligible)), replace=False)
-        pairs = _find_partners(contacts, seeds, cfg)
-        if len(pairs.c) == 0:
-            lap("sampling")
-            return finish(GraspSet.empty(frame), "no antipodal pair")
-        grasps = _candidates(pairs, contacts, cloud, cfg, DEFAULT_HEIGHT)
+            lap("normals")
+            return finish(GraspSet.empty(frame), target_reason or ("no object above the table" if target_mask is None
+                                                                   else "no object voxel on the target"))
+        scene.build_height_map(cfg)
+        lap("normals")
+        seeds = eligible[_spread(scene.uvh[eligible, :2], cfg.seed_spacing, cfg.n_samples, rng)]
+        grasps = _candidates(scene, seeds, cfg)
         lap("sampling")
         if len(grasps) == 0:
-            return finish(GraspSet.empty(frame), "no approach from the camera side fits an antipodal pair")
-        grasps = grasps.take(np.flatnonzero(self._voxel_free(cloud.points, grasps)))
+            return finish(GraspSet.empty(frame), "no antipodal chord fits the gripper")
+        free = self._voxel_free(scene.points[scene.off_table], grasps)
+        free &= ~collides_with_plane(grasps, scene.p0, scene.n, self.gripper)
+        grasps = grasps.take(np.flatnonzero(free))
         if target_mask is not None:
             grasps = grasps.take(np.flatnonzero(_in_mask(grasps.t, intrinsics, target_mask)))
         lap("collision")
@@ -236,7 +256,7 @@ class AntipodalDetector:
             return finish(GraspSet.empty(frame), "every candidate collides with the observed points or is empty"
                           if target_mask is None else "no collision-free grasp on the target")
         exact_time = 0.0
-        observed = _ObservedPoints(raw, valid, intrinsics)
+        observed = _ObservedPoints(raw, valid & ~scene.table_pixels(raw, cfg), intrinsics)
 
         def observed_free(candidates: GraspSet, j: int) -> bool:
             nonlocal exact_time
@@ -253,12 +273,14 @@ class AntipodalDetector:
                       "every candidate collides with the observed points")
 
     def _voxel_free(self, points: np.ndarray, grasps: GraspSet) -> np.ndarray:
-        """(K,) bool: no voxel point in the gripper boxes grown by `collision_clearance`, and not empty."""
+        """(K,) bool: no voxel point in the gripper boxes grown by `collision_clearance`, fingertips shortened by
+        half a voxel, and not empty. Near an object's foot a voxel mixes side and table points and its centroid
+        stands off the side face: the fingertips there are left to the exact pixel check of the NMS walk."""
         cfg, g = self.config, self.gripper
         grown = dataclasses.replace(g, finger_width=g.finger_width + cfg.collision_clearance,
                                     palm_depth=g.palm_depth + cfg.collision_clearance)
         padded = grasps.take(np.arange(len(grasps)))
-        padded.depth = grasps.depth + cfg.collision_clearance
+        padded.depth = grasps.depth - cfg.voxel / 2
         padded.height = grasps.height + 2 * cfg.collision_clearance
         check = check_grasps(points, padded, grown, min_between=cfg.min_points_between)
         return ~check.collides & ~check.empty
@@ -273,6 +295,421 @@ class AntipodalDetector:
         if centres.target_mask is None:
             return None, centres.reason
         return np.asarray(centres.target_mask, dtype=bool).reshape(intrinsics.shape), centres.reason
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The observed scene: cloud, table, objects, height map.
+
+
+class _Scene:
+    """One depth image seen from the table: voxels `points` (M, 3) in C, the table plane (point `p0`, unit normal
+    `n` toward the camera), `basis` (rows e1, e2, n in C) and every voxel's table coordinates `uvh` (M, 3)."""
+
+    def __init__(self, depth: np.ndarray, valid: np.ndarray, intrinsics: Intrinsics, cfg: AntipodalConfig,
+                 rng: np.random.Generator):
+        k = self.intrinsics = intrinsics
+        self.v, self.u = np.nonzero(valid)
+        z = depth[self.v, self.u]
+        pixels = np.column_stack([(self.u.astype(np.float32) - np.float32(k.cx)) * (z / np.float32(k.fx)),
+                                  (self.v.astype(np.float32) - np.float32(k.cy)) * (z / np.float32(k.fy)), z])
+        self.points, self.voxel_of, self.voxel_count = _voxelize(pixels, cfg.voxel)
+        plane = _fit_plane(self.points, cfg, rng)
+        if plane is None:  # no table: heights toward the camera from the farthest voxel
+            n, p0 = np.array([0.0, 0.0, -1.0]), np.array([0.0, 0.0, float(self.points[:, 2].max())])
+        else:
+            n, p0 = plane
+        e1 = np.array([1.0, 0.0, 0.0]) - n[0] * n
+        if np.linalg.norm(e1) < 0.3:
+            e1 = np.array([0.0, 1.0, 0.0]) - n[1] * n
+        e1 /= np.linalg.norm(e1)
+        self.n, self.p0, self.has_plane = n, p0, plane is not None
+        self.basis = np.stack([e1, np.cross(n, e1), n])
+        self.uvh = _to_table(self.points, p0, self.basis)
+        self.pixel_uvh = _to_table(pixels, p0, self.basis)
+        self.tree: cKDTree | None = None
+        # On the table: left to the exact plane test (raw table points scatter by the sensor noise around it).
+        self.off_table = self.uvh[:, 2] > cfg.plane_threshold if self.has_plane else np.ones(len(self.uvh), bool)
+
+    def table_pixels(self, depth: np.ndarray, cfg: AntipodalConfig) -> np.ndarray:
+        """(H, W) bool: pixels of `depth` within `plane_threshold` of the table plane (none without a plane)."""
+        if not self.has_plane:
+            return np.zeros(depth.shape, dtype=bool)
+        k, n = self.intrinsics, self.n.astype(np.float32)
+        x = (np.arange(k.width, dtype=np.float32) - np.float32(k.cx)) / np.float32(k.fx)
+        y = (np.arange(k.height, dtype=np.float32) - np.float32(k.cy)) / np.float32(k.fy)
+        height = depth * (n[0] * x[None, :] + n[1] * y[:, None] + n[2]) - np.float32(self.n @ self.p0)
+        return np.abs(height) <= cfg.plane_threshold
+
+    def voxel_share(self, pixel_flags: np.ndarray) -> np.ndarray:
+        """(M,) share of each voxel's pixels for which the (H, W) bool `pixel_flags` holds."""
+        flags = pixel_flags[self.v, self.u]
+        return np.bincount(self.voxel_of, weights=flags, minlength=len(self.points)) / self.voxel_count
+
+    def find_objects(self, cfg: AntipodalConfig) -> np.ndarray:
+        """(M,) bool: the voxels of graspable objects (module docstring, step 3); sets `objects`."""
+        above = np.flatnonzero(self.uvh[:, 2] > cfg.min_object_height)
+        self.objects = np.zeros(len(self.points), dtype=bool)
+        if len(above) == 0:
+            return self.objects
+        uvh = self.uvh[above]
+        cells = np.floor(uvh / cfg.cluster_link).astype(np.int64)
+        cells -= cells.min(axis=0)
+        grid = np.zeros(cells.max(axis=0) + 1, dtype=bool)
+        grid[cells[:, 0], cells[:, 1], cells[:, 2]] = True
+        labels, count = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
+        label = labels[cells[:, 0], cells[:, 1], cells[:, 2]] - 1
+        size = np.bincount(label, minlength=count)
+        top = np.zeros(count)
+        np.maximum.at(top, label, uvh[:, 2])
+        # Smaller principal extent of each cluster's footprint, from its 2-D covariance.
+        moments = [np.bincount(label, weights=w, minlength=count) for w in
+                   (uvh[:, 0], uvh[:, 1], uvh[:, 0] ** 2, uvh[:, 1] ** 2, uvh[:, 0] * uvh[:, 1])]
+        mu, mv = moments[0] / np.maximum(size, 1), moments[1] / np.maximum(size, 1)
+        cuu = moments[2] / np.maximum(size, 1) - mu * mu
+        cvv = moments[3] / np.maximum(size, 1) - mv * mv
+        cuv = moments[4] / np.maximum(size, 1) - mu * mv
+        angle = 0.5 * np.arctan2(2 * cuv, cuu - cvv)  # major axis
+        minor_u, minor_v = -np.sin(angle), np.cos(angle)
+        across = (uvh[:, 0] - mu[label]) * minor_u[label] + (uvh[:, 1] - mv[label]) * minor_v[label]
+        lo, hi = np.full(count, np.inf), np.full(count, -np.inf)
+        np.minimum.at(lo, label, across)
+        np.maximum.at(hi, label, across)
+        good = (size >= cfg.min_cluster_voxels) & (hi - lo <= cfg.max_cluster_width) & (top <= cfg.max_cluster_height)
+        self.objects[above] = good[label]
+        return self.objects.copy()
+
+    def build_height_map(self, cfg: AntipodalConfig) -> None:
+        """The height map over the objects' footprint (module docstring, step 4): `height` (I, J), `blocked`
+        (I, J) bool, gradients `grad_u`, `grad_v` (I, J) in metres per metre, `origin` (2,) of cell (0, 0)."""
+        c = cfg.cell
+        reach = cfg.max_width / 2 + 0.03  # a profile's half length, beyond the outermost seed
+        lo = self.uvh[self.objects, :2].min(axis=0) - reach
+        hi = self.uvh[self.objects, :2].max(axis=0) + reach
+        shape = (np.ceil((hi - lo) / c).astype(np.int64) + 1)
+        self.origin, self.cell = lo, c
+        ij = np.floor((self.pixel_uvh[:, :2] - lo) / c).astype(np.int64)
+        inside = np.all((ij >= 0) & (ij < shape), axis=1)
+        flat = ij[inside, 0] * shape[1] + ij[inside, 1]
+        height = np.full(int(shape[0] * shape[1]), -np.inf, dtype=np.float32)
+        np.maximum.at(height, flat, self.pixel_uvh[inside, 2].astype(np.float32))
+        height = height.reshape(shape)
+        self.observed = np.isfinite(height)
+        for _ in range(2):  # holes: the lowest known neighbour (does not grow objects into their shadows)
+            known = np.isfinite(height)
+            lowest = -ndimage.maximum_filter(np.where(known, -height, -np.inf), size=3)
+            height = np.where(known, height, lowest)
+        height = np.where(np.isfinite(height), height, 0.0).astype(np.float32)
+        # Cells the camera cannot see (their table point projects outside the image) hold anything.
+        gi, gj = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
+        centres = np.stack([lo[0] + (gi.ravel() + 0.5) * c, lo[1] + (gj.ravel() + 0.5) * c], axis=1)
+        p = self.p0 + centres @ self.basis[:2]
+        k = self.intrinsics
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pu = k.fx * p[:, 0] / p[:, 2] + k.cx
+            pv = k.fy * p[:, 1] / p[:, 2] + k.cy
+        seen = (p[:, 2] > 0) & (pu >= -0.5) & (pu < k.width - 0.5) & (pv >= -0.5) & (pv < k.height - 0.5)
+        self.blocked = ~seen.reshape(shape)
+        self.height = height
+        smooth = ndimage.gaussian_filter(height, 1.0)
+        self.grad_u = np.gradient(smooth, axis=0) / np.float32(c)
+        self.grad_v = np.gradient(smooth, axis=1) / np.float32(c)
+        self.profile_height = np.where(self.blocked, np.float32(np.inf), height)
+
+    def cells(self, uv: np.ndarray) -> np.ndarray:
+        """Flat height-map indices of table-plane points uv (..., 2), clipped to the map."""
+        shape = self.height.shape
+        i = np.clip(np.floor((uv[..., 0] - self.origin[0]) / self.cell).astype(np.int64), 0, shape[0] - 1)
+        j = np.clip(np.floor((uv[..., 1] - self.origin[1]) / self.cell).astype(np.int64), 0, shape[1] - 1)
+        return i * shape[1] + j
+
+    def contact_normals(self, contacts: np.ndarray, cfg: AntipodalConfig) -> tuple[np.ndarray, np.ndarray]:
+        """PCA normals (N, 3), in C and oriented toward the camera, of the object voxels near contact points
+        (N, 3) in C, and (N,) bool: a voxel lies within one voxel edge of the contact (that side is seen)."""
+        if self.tree is None:
+            self.object_index = np.flatnonzero(self.objects)
+            self.tree = cKDTree(self.points[self.object_index])
+        dist, nearest = self.tree.query(contacts, k=1, distance_upper_bound=1.5 * cfg.voxel, workers=-1)
+        seen = np.isfinite(dist)
+        normals = np.zeros((len(contacts), 3))
+        if seen.any():
+            unique, inverse = np.unique(nearest[seen], return_inverse=True)
+            query = self.points[self.object_index[unique]]
+            n, ok = _pca_normals(self.points[self.object_index], self.tree, query, cfg.normal_radius,
+                                 cfg.normal_knn)
+            normals[seen] = n[inverse]
+            seen[np.flatnonzero(seen)[~ok[inverse]]] = False
+        return normals, seen
+
+
+def _to_table(points: np.ndarray, p0: np.ndarray, basis: np.ndarray) -> np.ndarray:
+    """(N, 3) float32 table coordinates (u, v, height) of points (N, 3) in C (column by column: a strided (N, 3)
+    matrix product is slow)."""
+    d = [points[:, i].astype(np.float32) - np.float32(p0[i]) for i in range(3)]
+    b = basis.astype(np.float32)
+    return np.stack([d[0] * b[r, 0] + d[1] * b[r, 1] + d[2] * b[r, 2] for r in range(3)], axis=1)
+
+
+def _fit_plane(points: np.ndarray, cfg: AntipodalConfig, rng: np.random.Generator):
+    """The dominant plane of the points (module docstring, step 2): (unit normal toward the camera, a point on
+    it), or None when no plane holds `min_plane_share` of them."""
+    m = len(points)
+    if m < 3:
+        return None
+    sub = points if m <= 8000 else points[rng.choice(m, 8000, replace=False)]
+    sub = sub.astype(np.float64)
+    idx = rng.integers(0, len(sub), (cfg.plane_iterations, 3))
+    a, b, c = sub[idx[:, 0]], sub[idx[:, 1]], sub[idx[:, 2]]
+    normals = np.cross(b - a, c - a)
+    length = np.linalg.norm(normals, axis=1)
+    ok = length > 1e-12
+    if not ok.any():
+        return None
+    normals, a = normals[ok] / length[ok, None], a[ok]
+    offsets = np.einsum("hj,hj->h", normals, a)
+    counts = (np.abs(sub @ normals.T - offsets) < cfg.plane_threshold).sum(axis=0)
+    best = int(np.argmax(counts))
+    if counts[best] < cfg.min_plane_share * len(sub):
+        return None
+    normal, point = normals[best], a[best]
+    for _ in range(2):  # least squares on the inliers
+        inliers = points[np.abs((points - point) @ normal) < cfg.plane_threshold].astype(np.float64)
+        if len(inliers) < 3:
+            return None
+        point = inliers.mean(axis=0)
+        normal = np.linalg.svd(inliers - point, full_matrices=False)[2][2]
+    if normal @ point > 0:  # toward the camera at the origin
+        normal = -normal
+    return normal, point
+
+
+def _spread(uv: np.ndarray, spacing: float, count: int, rng: np.random.Generator) -> np.ndarray:
+    """Indices of at most `count` of the points uv (N, 2), at most one per `spacing` square (a random one), in
+    random order."""
+    order = rng.permutation(len(uv))
+    cells = np.floor(uv[order] / spacing).astype(np.int64)
+    cells -= cells.min(axis=0)
+    key = cells[:, 0] * (int(cells[:, 1].max()) + 1) + cells[:, 1]
+    _, first = np.unique(key, return_index=True)
+    pick = order[np.sort(first)]
+    return pick[rng.permutation(len(pick))[:count]]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Chords and candidate grasps.
+
+
+def _runs(above: np.ndarray, centre: int) -> tuple[np.ndarray, np.ndarray]:
+    """First and last index (...,) of the run of True around `centre` along the last axis of `above` (...,
+    A); where above[..., centre] is False both are centre with last < first."""
+    left = np.cumprod(above[..., centre::-1], axis=-1).sum(axis=-1)
+    right = np.cumprod(above[..., centre:], axis=-1).sum(axis=-1)
+    return centre - left + 1, centre + right - 1
+
+
+def _masked_max(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    return np.where(mask, values, -np.inf).max(axis=-1)
+
+
+@dataclass
+class _Chords:
+    """Cross-sections of N (seed, closing direction) pairs in the table plane (module docstring, step 6): `ok`
+    (N,) bool, contacts at a_l < a_r along the direction from the seed, grasp centre `mid`, `width`, origin
+    height `h_o`, `depth`, the free height under the fingertips `room`, and the height map's inward outline
+    normals at the two contacts `inward_l`, `inward_r` (N, 2) (each points into the chord)."""
+
+    ok: np.ndarray
+    a_l: np.ndarray
+    a_r: np.ndarray
+    mid: np.ndarray
+    width: np.ndarray
+    h_o: np.ndarray
+    depth: np.ndarray
+    room: np.ndarray
+    inward_l: np.ndarray
+    inward_r: np.ndarray
+    steep_l: np.ndarray
+    steep_r: np.ndarray
+    support: np.ndarray
+    top: np.ndarray = None
+
+
+def _chords(scene: _Scene, suv: np.ndarray, d: np.ndarray, cfg: AntipodalConfig) -> _Chords:
+    """The chords through table points suv (N, 2) along unit directions d (N, 2)."""
+    step = scene.cell
+    finger = 0.01  # GraspNet finger width (GripperModel.finger_width)
+    half = int(np.ceil((cfg.max_width / 2 + finger + 2 * step) / step))
+    a = (np.arange(-half, half + 1) * step).astype(np.float32)  # positions along the closing direction
+    centre, last = half, 2 * half
+    b = np.linspace(-DEFAULT_HEIGHT / 2 + step / 2, DEFAULT_HEIGHT / 2 - step / 2, _SLAB_LINES).astype(np.float32)
+    d = d.astype(np.float32)
+    e = np.stack([-d[:, 1], d[:, 0]], axis=1)
+    along = suv[:, None, :].astype(np.float32) + a[None, :, None] * d[:, None, :]  # (N, A, 2)
+    heights = scene.profile_height.ravel()
+    profile = heights[scene.cells(along)]
+    lines = [heights[scene.cells(along + offset * e[:, None, :])] for offset in b if offset != 0]
+    slab = np.maximum.reduce([profile, *lines])  # the highest across the finger height
+    h_seed = profile[:, centre]
+    floor = slab.min(axis=1)
+    ok = np.isfinite(h_seed) & (h_seed - np.maximum(floor, 0.0) > cfg.min_object_height)
+    depths = np.sort(np.asarray(cfg.depths, dtype=np.float32))
+
+    lifted = np.where(slab < cfg.min_object_height, 0.0, slab)  # table-high points are the table
+
+    def fingers(level):
+        """The run of the slab above `level` around the seed (it must lie between the fingers), the centre and
+        width it gives, the highest point beside it under the fingers and the highest point between the
+        fingers' outer faces (under the palm)."""
+        first, stop = _runs(lifted > level[:, None], centre)
+        s_l = a[np.clip(first, 0, last)]  # (a cell holding any object point counts: the run's end samples
+        s_r = a[np.clip(stop, 0, last)]  # lie about half a cell beyond the outline on average)
+        mid = (s_l + s_r) / 2
+        width = np.maximum(s_r - s_l + 2 * cfg.width_margin, cfg.min_width)
+        rel = np.abs(a[None, :] - mid[:, None])
+        outer = width[:, None] / 2 + finger + step / 2
+        under = _masked_max(lifted, (rel > (s_r - s_l)[:, None] / 2 + step / 2) & (rel < outer))
+        top = _masked_max(slab, rel < outer)
+        fits = (first > 0) & (stop < last) & (stop >= first) & (s_r - s_l + 2 * cfg.width_margin <= cfg.max_width)
+        return mid, width, under, top, fits
+
+    # The run at the seed's mid height, or as low as the palm lets it be below the seed, finds the object's top
+    # and what lies beside it; the origin goes to mid height between them, as low as the palm allows.
+    _, _, under, top, fits = fingers(np.maximum(floor + 0.5 * (h_seed - floor),
+                                                h_seed - _PALM_BACK + cfg.palm_clearance))
+    base = np.maximum(under, 0.0)
+    lower = top - _PALM_BACK + cfg.palm_clearance
+    upper = np.minimum(h_seed, top) - cfg.finger_clearance
+    ok &= fits & (lower <= upper)
+    h_o = np.where(ok, np.clip(base + 0.5 * (top - base), lower, upper), 0.0).astype(np.float32)
+    # The shallowest depth whose fingers clear: everything higher than the fingertips (less the clearance) lies
+    # between the fingers (a round object's bulge below the contacts included), nothing that high beside them.
+    mid = width = np.zeros(len(suv), dtype=np.float32)
+    depth = np.zeros(len(suv), dtype=np.float32)
+    room = np.zeros(len(suv), dtype=np.float32)
+    found = np.zeros(len(suv), dtype=bool)
+    for dd in depths:
+        level = h_o - dd - cfg.finger_clearance
+        m, w, under, top, fits = fingers(level)
+        new = ok & ~found & fits & (level > 0) & (under <= level) & (top <= h_o + _PALM_BACK - cfg.palm_clearance)
+        mid, width, depth = np.where(new, m, mid), np.where(new, w, width), np.where(new, dd, depth)
+        room = np.where(new, h_o - dd - np.maximum(under, 0.0), room)
+        found |= new
+    ok &= found
+    # The contacts: the centre line's run at the origin height.
+    first, stop = _runs(profile >= h_o[:, None], centre)
+    a_l, a_r = a[np.clip(first, 0, last)], a[np.clip(stop, 0, last)]
+    # Nothing else between the fingers: the fingers' run may pass the contacts by a round object's bulge only.
+    inner_l, inner_r = mid - width / 2 + cfg.width_margin, mid + width / 2 - cfg.width_margin
+    ok &= (stop > first) & (a_l - inner_l <= _BULGE) & (inner_r - a_r <= _BULGE)
+    # The surface's slope along the closing direction at each contact: how far the centre line's runs at
+    # `_SLOPE_RISE` below and above the origin height reach beyond each other (a wall: within a sample).
+    rise_lo = np.maximum(h_o - _SLOPE_RISE, 0.0)
+    rise_hi = np.minimum(h_o + _SLOPE_RISE, h_seed - 0.001)
+    low_first, low_stop = _runs(profile >= rise_lo[:, None], centre)
+    high_first, high_stop = _runs(profile >= rise_hi[:, None], centre)
+    rise = np.maximum(rise_hi - rise_lo, 1e-4)
+    inward, steepness = [], []
+    for contact, sign, run in ((a_l, 1.0, (high_first - low_first) * step),
+                               (a_r, -1.0, (low_stop - high_stop) * step)):
+        at = suv + contact[:, None] * d
+        g = np.zeros((len(suv), 2), dtype=np.float32)
+        for offset in (-step, 0.0, step):
+            flat = scene.cells(at + offset * e)
+            g += np.stack([scene.grad_u.ravel()[flat], scene.grad_v.ravel()[flat]], axis=1)
+        inward.append(sign * g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12))
+        slope = rise / np.maximum(run, step / 2)
+        steepness.append(slope / np.sqrt(1.0 + slope * slope))  # cos(normal, horizontal) of the surface h(a)
+    # Pad support: the share of the lines across the finger height on which the object reaches both contacts
+    # (a contact at a corner or at the end of a ridge is held by part of the pad only).
+    rows = np.arange(len(suv))
+    support = np.ones(len(suv), dtype=np.float32)
+    for index in (np.clip(first, 0, last), np.clip(stop, 0, last)):
+        reached = sum((line[rows, index] >= h_o - _SLOPE_RISE).astype(np.float32) for line in lines)
+        support = np.minimum(support, (1.0 + reached) / (1 + len(lines)))
+    return _Chords(ok, a_l, a_r, mid, width, h_o, depth, room, inward[0], inward[1], steepness[0], steepness[1],
+                   support, top)
+
+
+def _candidates(scene: _Scene, seeds: np.ndarray, cfg: AntipodalConfig) -> GraspSet:
+    """Scored grasp candidates through the seed voxels (module docstring, steps 6-9), in C."""
+    phi = np.pi * np.arange(cfg.n_angles) / cfg.n_angles
+    dirs = np.stack([np.cos(phi), np.sin(phi)], axis=1)
+    s_i = np.repeat(np.arange(len(seeds)), len(dirs))
+    d = np.tile(dirs, (len(seeds), 1))
+    suv = scene.uvh[seeds, :2].astype(np.float64)
+    chords = _chords(scene, suv[s_i], d, cfg)
+    # Align the jaw with the outline normals of the first chords and cut again along that direction.
+    keep = np.flatnonzero(chords.ok)
+    s_i, d = s_i[keep], d[keep]
+    turned = chords.inward_l[keep] + chords.inward_r[keep]
+    length = np.linalg.norm(turned, axis=1)
+    aligned = (length > 1.0) & (_rows_dot(turned, d) > np.cos(cfg.max_contact_angle) * length)
+    d = np.where(aligned[:, None], turned / np.maximum(length, 1e-12)[:, None], d)
+    chords = _chords(scene, suv[s_i], d, cfg)
+    keep = np.flatnonzero(chords.ok)
+    if len(keep) == 0:
+        return GraspSet.empty("C")
+    s_i, d = s_i[keep], d[keep]
+    c = {name: getattr(chords, name)[keep].astype(np.float64) for name in
+         ("a_l", "a_r", "mid", "width", "h_o", "depth", "room", "inward_l", "inward_r", "steep_l", "steep_r",
+          "support")}
+    origin_uv = suv[s_i] + c["mid"][:, None] * d
+
+    # Antipodality: the outline normal of the height map, or the observed surface's PCA normal where the camera
+    # sees that side (module docstring, step 7).
+    d = d.astype(np.float64) / np.linalg.norm(d, axis=1, keepdims=True).astype(np.float64)
+    y = d @ scene.basis[:2]  # (N, 3) closing axes in C
+    y /= np.linalg.norm(y, axis=1, keepdims=True)
+    quality = np.ones(len(s_i))
+    for pos, inward, steep_hm in (("a_l", "inward_l", "steep_l"), ("a_r", "inward_r", "steep_r")):
+        outline = _rows_dot(c[inward], d) * c[steep_hm]
+        at = suv[s_i] + c[pos][:, None] * d
+        contact = scene.p0 + at @ scene.basis[:2] + c["h_o"][:, None] * scene.n
+        normal, seen = scene.contact_normals(contact, cfg)
+        steep = np.abs(normal @ scene.n) < _STEEP  # a side face, not the top face's edge
+        if _DEBUG is not None:
+            _DEBUG.setdefault("seen", []).append((seen & steep).astype(float))
+            fz = suv[s_i] + (c[pos] + np.sign(c[pos] - c["mid"]) * 0.008)[:, None] * d
+            _DEBUG.setdefault("unk", []).append((~scene.observed.ravel()[scene.cells(fz)]).astype(float))
+        quality = np.minimum(quality, np.where(seen & steep, np.abs(_rows_dot(normal, y)), outline))
+    keep = np.flatnonzero(quality >= np.cos(cfg.max_contact_angle))
+    if _DEBUG is not None:
+        _DEBUG["top"] = chords.top[chords.ok]
+    if len(keep) == 0:
+        return GraspSet.empty("C")
+    s_i, y, origin_uv, quality = s_i[keep], y[keep], origin_uv[keep], quality[keep]
+    c = {name: value[keep] for name, value in c.items()}
+    t = scene.p0 + origin_uv @ scene.basis[:2] + c["h_o"][:, None] * scene.n
+    x0 = np.tile(-scene.n, (len(t), 1))
+    z0 = np.cross(x0, y)
+    ray = t / np.linalg.norm(t, axis=1, keepdims=True)
+    depths = np.sort(np.asarray(cfg.depths, dtype=np.float64))
+    sets = []
+    for beta in cfg.tilts:
+        x = np.cos(beta) * x0 - np.sin(beta) * z0
+        z = np.sin(beta) * x0 + np.cos(beta) * z0
+        # A tilted finger reaches lower by its half height's sine: the deepest depth that still clears.
+        reach = (c["depth"] + c["room"] - cfg.finger_clearance - DEFAULT_HEIGHT / 2 * abs(np.sin(beta))) / np.cos(beta)
+        fit = np.minimum(c["depth"], depths[np.maximum(np.searchsorted(depths, reach + 1e-9) - 1, 0)])
+        facing = (_rows_dot(x, ray) >= np.cos(cfg.max_approach_angle) - 1e-9) & (reach >= depths[0] - 1e-9)
+        score = quality * c["support"] * (0.8 + 0.2 * fit / depths[-1]) * ((1 - cfg.approach_weight)
+                                                             + cfg.approach_weight * np.cos(beta))
+        oid = None
+        if _DEBUG is not None:
+            feats = dict(quality=quality, sup=c["support"], beta=np.full(len(t), beta), fit=fit, **{k: v for k, v in c.items() if v.ndim == 1},
+                         seen_l=_DEBUG["seen"][0][keep], seen_r=_DEBUG["seen"][1][keep],
+                         unk_l=_DEBUG["unk"][0][keep], unk_r=_DEBUG["unk"][1][keep], top=_DEBUG["top"][keep])
+            base_i = len(_DEBUG["rows"])
+            for i in np.flatnonzero(facing):
+                _DEBUG["rows"].append({k: float(v[i]) for k, v in feats.items()})
+            oid = np.arange(base_i, base_i + int(facing.sum()))
+        sets.append(GraspSet(np.stack([x, y, z], axis=2)[facing], t[facing], c["width"][facing], fit[facing],
+                             np.full(int(facing.sum()), DEFAULT_HEIGHT), score[facing], object_id=oid,
+                             region_id=seeds[s_i[facing]]))
+    return GraspSet.concatenate(sets, "C")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Shared helpers.
 
 
 def _in_mask(points_C: np.ndarray, intrinsics: Intrinsics, mask: np.ndarray) -> np.ndarray:
@@ -380,57 +817,6 @@ def _voxelize(points: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray, 
     return centroids, voxel_of, counts
 
 
-def _occluding_contours(depth: np.ndarray, valid: np.ndarray, jump: float, search_px: int):
-    """Occluding-contour pixels (module docstring, step 2) and their unit image directions toward the far side.
-
-    Returns (v, u, du, dv): (N,) rows, columns and directions. In a direction, the far side is "farther" when the
-    first valid pixel within `search_px` steps and the valid pixel after it (if any within one more step) are both
-    farther by more than `jump` (two pixels, so that a noise spike is no contour), or when no pixel within
-    `search_px` steps is valid (a hole or a shadow). Pixels off the image never count. A contour pixel has at least
-    two farther directions, no direction whose first valid pixel is nearer by more than `jump`, and a clear mean
-    direction. Only pixels near a depth jump or a large hole are examined (a cheap image filter finds them)."""
-    h, w = depth.shape
-    r = search_px
-    z = np.where(valid, depth, np.nan).astype(np.float32)
-    size = 2 * (r + 1) + 1
-    farther = ndimage.maximum_filter(np.where(valid, depth, -np.inf).astype(np.float32), size=size) - z > jump
-    big_hole = ndimage.binary_erosion(~valid, structure=np.ones((3, 3), dtype=bool), border_value=0)
-    near_hole = ndimage.maximum_filter(big_hole, size=size) if big_hole.any() else big_hole
-    with np.errstate(invalid="ignore"):
-        v, u = np.nonzero(valid & (farther | near_hole))
-    zc = z[v, u]
-    pad = r + 1
-    padded = np.full((h + 2 * pad, w + 2 * pad), _OUTSIDE, dtype=np.float32)
-    padded[pad:pad + h, pad:pad + w] = z
-    steps = np.arange(1, r + 2)
-    far_u = np.zeros(len(v), dtype=np.float32)
-    far_v = np.zeros(len(v), dtype=np.float32)
-    n_far = np.zeros(len(v), dtype=np.int64)
-    near = np.zeros(len(v), dtype=bool)
-    rows_index = np.arange(len(v))
-    for du, dv in _DIRECTIONS:
-        vals = padded[v[:, None] + pad + dv * steps, u[:, None] + pad + du * steps]  # (N, r + 1)
-        seen = ~np.isnan(vals)
-        seen_early = seen[:, :r]
-        any_seen = seen_early.any(axis=1)
-        k1 = np.argmax(seen_early, axis=1)
-        f1 = vals[rows_index, k1]
-        later = seen & (steps[None, :] - 1 > k1[:, None])
-        has2 = later.any(axis=1)
-        f2 = vals[rows_index, np.argmax(later, axis=1)]
-        inside1 = any_seen & (f1 != _OUTSIDE)
-        second_ok = ~has2 | (f2 == _OUTSIDE) | (f2 - zc > jump)
-        far = ~any_seen | (inside1 & (f1 - zc > jump) & second_ok)
-        near |= inside1 & (f1 - zc < -jump)
-        norm = np.hypot(du, dv)
-        far_u += far * np.float32(du / norm)
-        far_v += far * np.float32(dv / norm)
-        n_far += far
-    magnitude = np.hypot(far_u, far_v)
-    keep = ~near & (n_far >= 2) & (magnitude > 0.5)
-    return v[keep], u[keep], far_u[keep] / magnitude[keep], far_v[keep] / magnitude[keep]
-
-
 def _pca_normals(points: np.ndarray, tree: cKDTree, query: np.ndarray, radius: float, knn: int):
     """Unit normals (Q, 3) at `query` (smallest principal axis of the neighbours within `radius`, at most `knn`),
     oriented toward the camera at the origin, and a (Q,) bool: at least 3 neighbours."""
@@ -450,394 +836,5 @@ def _pca_normals(points: np.ndarray, tree: cKDTree, query: np.ndarray, radius: f
     return normals, count >= 3
 
 
-@dataclass
-class _Contacts:
-    """Contact candidates: points (M, 3), unit normals (M, 3), whether each lies on the target and whether it is an
-    occluding-contour point (M,) bool; `ray` (M, 3): the unit viewing rays."""
-
-    points: np.ndarray
-    normals: np.ndarray
-    in_target: np.ndarray
-    contour: np.ndarray
-
-    def __post_init__(self):
-        self.ray = self.points / np.maximum(np.linalg.norm(self.points, axis=1, keepdims=True), 1e-12)
-        self.tree = cKDTree(self.points) if len(self.points) else None
-
-    def cos_to(self, index: np.ndarray, direction: np.ndarray) -> np.ndarray:
-        """(N,) cosine between unit `direction` (N, 3) and the normal of contacts `index` (N,). A contour point's
-        normal is known only up to a tilt away from the camera (the hidden face behind a silhouette may turn
-        further back): it may be any cos(a) n + sin(a) ray, a in [0, pi/2], and the best one counts."""
-        a = _rows_dot(self.normals[index], direction)
-        b = _rows_dot(self.ray[index], direction)
-        tilted = np.where(b <= 0, a, np.where(a >= 0, np.minimum(np.hypot(a, b), 1.0), b))
-        return np.where(self.contour[index], tilted, a)
-
-
-class _Cloud:
-    """The observed cloud of one depth image: pixel points, voxels, occluding contours."""
-
-    def __init__(self, depth: np.ndarray, valid: np.ndarray, intrinsics: Intrinsics, cfg: AntipodalConfig,
-                 target_mask: np.ndarray | None):
-        self.intrinsics, self.depth, self.valid, self.target = intrinsics, depth, valid, target_mask
-        self.v, self.u = np.nonzero(valid)
-        self.points, self.voxel_of, self.voxel_count = _voxelize(self._backproject(self.v, self.u), cfg.voxel)
-        self.tree = cKDTree(self.points)
-        self.contour = _occluding_contours(depth, valid, cfg.contour_jump, cfg.contour_search_px)
-
-    def _backproject(self, v: np.ndarray, u: np.ndarray) -> np.ndarray:
-        k = self.intrinsics
-        z = self.depth[v, u]
-        return np.column_stack([(u.astype(np.float32) - np.float32(k.cx)) * (z / np.float32(k.fx)),
-                                (v.astype(np.float32) - np.float32(k.cy)) * (z / np.float32(k.fy)), z])
-
-    def _voxel_share(self, pixel_flags: np.ndarray) -> np.ndarray:
-        """(M,) share of each voxel's pixels for which the (H, W) bool `pixel_flags` holds."""
-        flags = pixel_flags[self.v, self.u]
-        return np.bincount(self.voxel_of, weights=flags, minlength=len(self.points)) / self.voxel_count
-
-    def _steep_pixels(self, cfg: AntipodalConfig) -> np.ndarray:
-        """(H, W) bool: valid pixels whose quick normal is steep to the viewing ray (|cos| <= max_normal_view_cos
-        + 0.2), or unknown; the others surely face the camera.
-
-        The quick normal comes from the depth gradient (z_u, z_v), central differences over s pixels (about
-        normal_radius), one-sided where a side is missing or across a depth jump, unknown where both are. For
-        P = z (x, y, 1) with x = (u - cx) / fx, y = (v - cy) / fy, the normal is parallel to
-        (-fx z_u, -fy z_v, fx z_u x + fy z_v y + z) and its dot product with (x, y, 1) is z."""
-        k, valid = self.intrinsics, self.valid
-        h, w = valid.shape
-        z = np.where(valid, self.depth, np.nan).astype(np.float32)
-        s = int(np.clip(round(cfg.normal_radius * k.fx / float(np.median(self.depth[valid]))), 1, 12))
-        padded = np.pad(z, s, constant_values=np.nan)
-        jump = np.float32(cfg.contour_jump)
-
-        def derivative(dv: int, du: int) -> np.ndarray:
-            plus = padded[s + dv:s + dv + h, s + du:s + du + w]
-            minus = padded[s - dv:s - dv + h, s - du:s - du + w]
-            with np.errstate(invalid="ignore"):
-                has_p, has_m = np.abs(plus - z) <= jump, np.abs(minus - z) <= jump
-            both = (plus - minus) / np.float32(2 * s)
-            return np.where(has_p & has_m, both, np.where(has_p, (plus - z) / np.float32(s),
-                                                          np.where(has_m, (z - minus) / np.float32(s), np.nan)))
-
-        a = derivative(0, s) * np.float32(k.fx)
-        b = derivative(s, 0) * np.float32(k.fy)
-        x = ((np.arange(w, dtype=np.float32) - np.float32(k.cx)) / np.float32(k.fx))[None, :]
-        y = ((np.arange(h, dtype=np.float32) - np.float32(k.cy)) / np.float32(k.fy))[:, None]
-        nz = a * x + b * y + z
-        loose = np.float32(min(1.0, cfg.max_normal_view_cos + 0.2))
-        with np.errstate(invalid="ignore"):
-            facing = z * z > loose * loose * (a * a + b * b + nz * nz) * (x * x + y * y + 1)
-        return valid & ~facing
-
-    def contacts(self, cfg: AntipodalConfig) -> _Contacts:
-        """Contact candidates: voxels seen edge-on (PCA normals) and occluding-contour points (contour normals)."""
-        in_target = (self._voxel_share(self.target) >= 0.5 if self.target is not None
-                     else np.ones(len(self.points), dtype=bool))
-        steep = np.flatnonzero(self._voxel_share(self._steep_pixels(cfg)) >= 0.5)
-        points, normals, targets, kinds = [], [], [], []
-        if len(steep):
-            query = self.points[steep]
-            n, ok = _pca_normals(self.points, self.tree, query, cfg.normal_radius, cfg.normal_knn)
-            ray = query / np.linalg.norm(query, axis=1, keepdims=True)
-            edge_on = ok & (np.abs(np.einsum("ij,ij->i", n, ray)) <= cfg.max_normal_view_cos)
-            points.append(query[edge_on])
-            normals.append(n[edge_on])
-            targets.append(in_target[steep[edge_on]])
-            kinds.append(np.zeros(int(edge_on.sum()), dtype=bool))
-        cp, cn, ct = self._contour_points(cfg)
-        points.append(cp)
-        normals.append(cn)
-        targets.append(ct)
-        kinds.append(np.ones(len(cp), dtype=bool))
-        return _Contacts(np.concatenate(points), np.concatenate(normals), np.concatenate(targets),
-                         np.concatenate(kinds))
-
-    def _contour_points(self, cfg: AntipodalConfig):
-        """Voxelised contour pixels: centroids, normals (perpendicular to the ray, toward the far side), target."""
-        k = self.intrinsics
-        v, u, du, dv = self.contour
-        if len(u) == 0:
-            return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, dtype=bool)
-        p = self._backproject(v, u).astype(np.float64)
-        e = np.column_stack([du / k.fx, dv / k.fy, np.zeros(len(u))])
-        ray = p / np.linalg.norm(p, axis=1, keepdims=True)
-        n = e - np.einsum("ij,ij->i", e, ray)[:, None] * ray
-        n /= np.linalg.norm(n, axis=1, keepdims=True)
-        centroids, voxel_of, counts = _voxelize(p, cfg.voxel)
-        normals = np.stack([np.bincount(voxel_of, weights=n[:, i], minlength=len(counts)) for i in range(3)], 1)
-        length = np.linalg.norm(normals, axis=1)
-        ok = length > 0.5 * counts  # the pixels of a voxel roughly agree
-        normals = _refine_contour_normals(centroids, normals / np.maximum(length, 1e-12)[:, None], cfg.normal_radius)
-        if self.target is not None:
-            share = np.bincount(voxel_of, weights=self.target[v, u], minlength=len(counts)) / counts
-            in_target = share >= 0.5
-        else:
-            in_target = np.ones(len(counts), dtype=bool)
-        return centroids[ok], normals[ok], in_target[ok]
-
-
-def _refine_contour_normals(points: np.ndarray, normals: np.ndarray, radius: float) -> np.ndarray:
-    """Contour normals from the contour's own direction: where the contour points within `radius` of a point form a
-    line (largest principal axis t, clearly elongated), the normal is ray x t, signed like the pixel-direction
-    normal (8 image directions are too coarse for slanted edges); elsewhere (corners, short pieces) it stays."""
-    if len(points) < 3:
-        return normals
-    tree = cKDTree(points)
-    dist, idx = tree.query(points, k=min(12, len(points)), distance_upper_bound=radius)
-    found = np.isfinite(dist)
-    count = found.sum(axis=1)
-    neighbours = points[np.where(found, idx, 0)]
-    weight = found[:, :, None].astype(np.float64)
-    mean = (neighbours * weight).sum(axis=1) / count[:, None]
-    centred = (neighbours - mean[:, None]) * weight
-    values, vectors = np.linalg.eigh(np.matmul(centred.transpose(0, 2, 1), centred))
-    tangent = vectors[:, :, 2]
-    ray = points / np.linalg.norm(points, axis=1, keepdims=True)
-    refined = np.cross(ray, tangent)
-    length = np.linalg.norm(refined, axis=1)
-    refined /= np.maximum(length, 1e-12)[:, None]
-    refined *= np.where(_rows_dot(refined, normals) < 0, -1.0, 1.0)[:, None]
-    line = (count >= 3) & (values[:, 1] < 0.1 * values[:, 2]) & (length > 0.5) & (_rows_dot(refined, normals) > 0.5)
-    return np.where(line[:, None], refined, normals)
-
-
-@dataclass
-class _Pairs:
-    """P antipodal contact pairs: contacts p, q (P, 3), unit closing axis y (P, 3; the mean of the two opposite
-    normals, pointing from p's side to q's), midpoint c (P, 3), distance (q - p) . y (P,), antipodal quality (P,),
-    the contact indices of the seed p (P,) and of the partner q (P,)."""
-
-    p: np.ndarray
-    q: np.ndarray
-    y: np.ndarray
-    c: np.ndarray
-    distance: np.ndarray
-    quality: np.ndarray
-    seed: np.ndarray
-    partner: np.ndarray
-
-
-def _flatten(lists) -> tuple[np.ndarray, np.ndarray]:
-    """A sequence of index lists -> (owner, index) arrays."""
-    lengths = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(lists))
-    if lengths.sum() == 0:
-        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    flat = np.concatenate([np.asarray(x, dtype=np.int64) for x in lists if len(x)])
-    return np.repeat(np.arange(len(lists)), lengths), flat
-
-
 def _rows_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.einsum("ij,ij->i", a, b)
-
-
-def _find_partners(contacts: _Contacts, seeds: np.ndarray, cfg: AntipodalConfig) -> _Pairs:
-    """For each seed, the antipodal partner on the other side of y = -normal (module docstring, step 6)."""
-    cos_cone = np.cos(cfg.max_contact_angle)
-    reach = cfg.max_width - 2 * cfg.width_margin  # the longest contact distance that still fits the opening
-    p, n_p = contacts.points[seeds], contacts.normals[seeds]
-    owner, other = _flatten(contacts.tree.query_ball_point(p, reach, workers=-1, return_sorted=True))
-    d = contacts.points[other] - p[owner]
-    distance = np.linalg.norm(d, axis=1)
-    t = -_rows_dot(d, n_p[owner])  # how far along the seed's closing axis
-    ok = (distance > cfg.voxel) & (t > 0)
-    owner, other, d, distance, t = owner[ok], other[ok], d[ok], distance[ok], t[ok]
-    line = d / distance[:, None]
-    quality = np.minimum(contacts.cos_to(seeds[owner], -line), contacts.cos_to(other, line))
-    ok = quality >= cos_cone
-    owner, other, t, quality = owner[ok], other[ok], t[ok], quality[ok]
-    first = np.full(len(seeds), np.inf)
-    np.minimum.at(first, owner, t)
-    ok = t <= first[owner] + cfg.partner_cluster  # the first surface met, not one behind it
-    owner, other, t, quality = owner[ok], other[ok], t[ok], quality[ok]
-    # Best quality per seed (ties: the nearer partner, then the lower index).
-    order = np.lexsort((other, t, -quality, owner))
-    owner_sorted = owner[order]
-    best = order[np.flatnonzero(np.r_[True, owner_sorted[1:] != owner_sorted[:-1]])] if len(order) else order
-    i, j = seeds[owner[best]], other[best]
-    p_pts, q_pts = contacts.points[i], contacts.points[j]
-    axis = _closing_axis(contacts, i, j, cos_cone)
-    quality = np.minimum(contacts.cos_to(i, -axis), contacts.cos_to(j, axis))
-    return _Pairs(p_pts, q_pts, axis, (p_pts + q_pts) / 2, _rows_dot(q_pts - p_pts, axis), quality, i, j)
-
-
-def _closing_axis(contacts: _Contacts, i: np.ndarray, j: np.ndarray, cos_cone: float) -> np.ndarray:
-    """(P, 3) unit closing axes of the pairs (i, j), pointing from i to j: the mean of the two opposite normals
-    (flat pads meet both faces squarely, wherever on them the two points lie), or a seen surface's normal when the
-    other side is a contour that admits it (a silhouette tells only that the hidden face turns away)."""
-    mean = contacts.normals[j] - contacts.normals[i]
-    mean /= np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-12)
-    ci, cj = contacts.contour[i], contacts.contour[j]
-    from_i, from_j = -contacts.normals[i], contacts.normals[j]
-    use_i = ~ci & cj & (contacts.cos_to(j, from_i) >= cos_cone)
-    use_j = ci & ~cj & (contacts.cos_to(i, -from_j) >= cos_cone)
-    axis = np.where(use_i[:, None], from_i, mean)
-    return np.where(use_j[:, None], from_j, axis)
-
-
-def _frames(c: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The head-on approach a0 (the viewing ray at c made perpendicular to y), b0 = y x a0, z0 = a0 x y, and
-    whether a0 exists (y not along the ray)."""
-    ray = c / np.linalg.norm(c, axis=1, keepdims=True)
-    a0 = ray - _rows_dot(ray, y)[:, None] * y
-    a0_norm = np.linalg.norm(a0, axis=1)
-    a0 = a0 / np.maximum(a0_norm, 1e-12)[:, None]
-    return a0, np.cross(y, a0), np.cross(a0, y), a0_norm > 1e-6
-
-
-def _supporting(pairs: _Pairs, contacts: _Contacts, y: np.ndarray, a0: np.ndarray, z0: np.ndarray,
-                cfg: AntipodalConfig, height: float) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Per side (the p side, then the q side): (pair, contact) index arrays of the supporting contacts, candidates
-    within `voxel` of that contact's plane (along y) whose normals oppose the jaw within the friction cone, within
-    1.5 finger heights of c along z0 and one finger height along a0 (near the contacts)."""
-    cos_cone = np.cos(cfg.max_contact_angle)
-    x_lo, x_hi = -height, height
-    radius = float(np.linalg.norm([cfg.voxel, 1.5 * height, height]))
-    sides = []
-    for contact, sign in ((pairs.p, -1.0), (pairs.q, 1.0)):
-        owner, other = _flatten(contacts.tree.query_ball_point(contact, radius, workers=-1, return_sorted=True))
-        rel = contacts.points[other] - pairs.c[owner]
-        along_x = _rows_dot(rel, a0[owner])
-        ok = ((np.abs(_rows_dot(contacts.points[other] - contact[owner], y[owner])) <= cfg.voxel)
-              & (np.abs(_rows_dot(rel, z0[owner])) <= 1.5 * height) & (along_x >= x_lo) & (along_x <= x_hi)
-              & (contacts.cos_to(other, sign * y[owner]) >= cos_cone))
-        sides.append((owner[ok], other[ok]))
-    return sides
-
-
-def _refine_axis(pairs: _Pairs, contacts: _Contacts, sides, cos_cone: float) -> tuple[np.ndarray, np.ndarray]:
-    """Closing axes fitted to the supporting contacts of both sides (P, 3), and the distance between the two sides'
-    planes along them (P,).
-
-    The two sides lie in parallel planes: the axis is the direction of least spread of the pooled within-side
-    covariance. When the supports are (nearly) two parallel lines (two contour edges), that leaves the axis free
-    about them; it is then the step between the sides' centroids made perpendicular to the lines. Pairs whose fit
-    leaves a contact's friction cone (or has no support) keep the axis they came with."""
-    n = len(pairs.c)
-    means, cov, counts = [], np.zeros((n, 3, 3)), []
-    for owner, other in sides:
-        count = np.bincount(owner, minlength=n).astype(np.float64)
-        points = contacts.points[other]
-        mean = np.stack([np.bincount(owner, weights=points[:, i], minlength=n) for i in range(3)], 1)
-        mean /= np.maximum(count, 1)[:, None]
-        d = points - mean[owner]
-        for i in range(3):
-            for j in range(i, 3):
-                cov[:, i, j] += np.bincount(owner, weights=d[:, i] * d[:, j], minlength=n)
-        means.append(mean)
-        counts.append(count)
-    cov = np.triu(cov) + np.triu(cov, 1).transpose(0, 2, 1)
-    values, vectors = np.linalg.eigh(cov)
-    step = means[1] - means[0]
-    along = vectors[:, :, 2]
-    across = step - _rows_dot(step, along)[:, None] * along
-    across /= np.maximum(np.linalg.norm(across, axis=1, keepdims=True), 1e-12)
-    lines = values[:, 1] < 0.05 * values[:, 2]
-    axis = np.where(lines[:, None], across, vectors[:, :, 0])
-    axis *= np.where(_rows_dot(axis, pairs.y) < 0, -1.0, 1.0)[:, None]
-    ok = ((counts[0] >= 2) & (counts[1] >= 2) & (_rows_dot(axis, pairs.y) > cos_cone)
-          & np.all(np.isfinite(axis), axis=1))
-    axis = np.where(ok[:, None], axis, pairs.y)
-    distance = np.where(ok, _rows_dot(step, axis), pairs.distance)
-    return axis, distance
-
-
-def _candidates(pairs: _Pairs, contacts: _Contacts, cloud: _Cloud, cfg: AntipodalConfig, height: float) -> GraspSet:
-    """Grasp candidates of every pair x kept approach x depth, scored (module docstring, steps 7-8, 10)."""
-    a0, b0, z0, good = _frames(pairs.c, pairs.y)
-    y, distance = _refine_axis(pairs, contacts, _supporting(pairs, contacts, pairs.y, a0, z0, cfg, height),
-                               np.cos(cfg.max_contact_angle))
-    quality = np.minimum(contacts.cos_to(pairs.seed, -y), contacts.cos_to(pairs.partner, y))
-    a0, b0, z0, good = _frames(pairs.c, y)
-    sides = _supporting(pairs, contacts, y, a0, z0, cfg, height)
-    # Slide c along z0 to the middle of the stretch that both sides support (at most one finger height), then
-    # count the support within the pads there.
-    n = len(pairs.c)
-    along_z = [_rows_dot(contacts.points[other] - pairs.c[owner], z0[owner]) for owner, other in sides]
-    lo, hi = np.full((2, n), np.inf), np.full((2, n), -np.inf)
-    for k, (owner, _) in enumerate(sides):
-        np.minimum.at(lo[k], owner, along_z[k])
-        np.maximum.at(hi[k], owner, along_z[k])
-    lo, hi = lo.max(axis=0), hi.min(axis=0)
-    with np.errstate(invalid="ignore"):
-        shift = np.where(lo <= hi, np.clip((lo + hi) / 2, -height, height), 0.0)
-    full = max(1, int(round(0.8 * height / cfg.voxel)))
-    count = [np.bincount(owner[np.abs(az - shift[owner]) <= height / 2], minlength=n)
-             for (owner, _), az in zip(sides, along_z, strict=True)]
-    support = np.minimum(1.0, np.minimum(count[0], count[1]) / full)
-    c = pairs.c + shift[:, None] * z0
-    # Neighbouring seeds often slide to the same pair: keep the best of each such cluster (they would only give
-    # near-copies of the same grasps for NMS to remove).
-    pick = _distinct_pairs(c, y, quality * support, 2 * cfg.voxel, _PAIR_ANGLE)
-    c, y, distance, quality, support = c[pick], y[pick], distance[pick], quality[pick], support[pick]
-    a0, b0, good, seed = a0[pick], b0[pick], good[pick], pairs.seed[pick]
-    ray = c / np.linalg.norm(c, axis=1, keepdims=True)
-
-    phi = 2 * np.pi * np.arange(cfg.n_angles) / cfg.n_angles
-    x = np.cos(phi)[None, :, None] * a0[:, None, :] + np.sin(phi)[None, :, None] * b0[:, None, :]  # (P, A, 3)
-    facing = np.einsum("pai,pi->pa", x, ray)
-    keep = (facing >= np.cos(cfg.max_approach_angle) - 1e-9) & good[:, None] & (support > 0)[:, None]
-
-    # Per kept (pair, approach): the voxel points near c, in that grasp frame.
-    pc, ac = np.nonzero(keep)
-    reach = np.sort(np.asarray(cfg.depths, dtype=np.float64))[::-1]  # deeper first: wins score ties
-    radius = float(np.linalg.norm([cfg.max_width / 2, height / 2 + cfg.collision_clearance,
-                                   max(cfg.max_front_offset, reach[0])]))
-    owner, other = _flatten(cloud.tree.query_ball_point(c, radius, workers=-1, return_sorted=True))
-    rel = cloud.points[other] - c[owner]
-    ay = np.abs(_rows_dot(rel, y[owner]))
-    near = ay < cfg.max_width / 2
-    owner, rel, ay = owner[near], rel[near], ay[near]
-    count = np.bincount(owner, minlength=len(c))
-    start = np.cumsum(count) - count
-    idx = _flat_ranges(start[pc], count[pc])
-    combo = np.repeat(np.arange(len(pc)), count[pc])
-    xk = x[pc, ac]
-    px = _rows_dot(rel[idx], xk[combo])
-    in_z = np.abs(_rows_dot(rel[idx], np.cross(xk, y[pc])[combo])) < height / 2 + cfg.collision_clearance
-    ay = ay[idx]
-    # Front offset s: the observed point nearest the camera between the jaws moves the origin back to it.
-    half = (distance / 2 + cfg.width_margin)[pc]
-    front = in_z & (ay < half[combo]) & (px <= 0) & (px >= -cfg.max_front_offset)
-    s = np.zeros(len(pc))
-    np.maximum.at(s, combo[front], -px[front])
-    # Width: the contacts' distance, widened to the points between the jaws up to one voxel past the contacts (a
-    # ragged or slanted edge), plus the margins.
-    spread = in_z & (px >= -cfg.max_front_offset) & (ay <= half[combo] + cfg.voxel / 2)
-    extent = np.zeros((len(pc), len(reach)))
-    for r, d in enumerate(reach):
-        sel = spread & (px <= d)
-        np.maximum.at(extent[:, r], combo[sel], ay[sel])
-    width = np.maximum(distance[pc][:, None], 2 * extent) + 2 * cfg.width_margin  # (combos, reaches)
-    origin = c[pc] - s[:, None] * xk
-    facing_origin = _rows_dot(xk, origin / np.linalg.norm(origin, axis=1, keepdims=True))
-    fits = (width <= cfg.max_width + 1e-9) & (facing_origin >= np.cos(cfg.max_approach_angle))[:, None]
-    ci, ri = np.nonzero(fits)  # row-major: deeper reaches first within each (pair, approach)
-    pi = pc[ci]
-    xs = xk[ci]
-    R = np.stack([xs, y[pi], np.cross(xs, y[pi])], axis=2)
-    score = quality[pi] * support[pi] * ((1 - cfg.approach_weight) + cfg.approach_weight * facing_origin[ci])
-    return GraspSet(R, origin[ci], np.maximum(width[ci, ri], cfg.min_width), s[ci] + reach[ri],
-                    np.full(len(pi), height), score, region_id=seed[pi])
-
-
-def _distinct_pairs(c: np.ndarray, y: np.ndarray, score: np.ndarray, distance: float, angle: float) -> np.ndarray:
-    """Sorted indices of the pairs kept by a greedy suppression (best score first) of pairs whose centres are closer
-    than `distance` and whose closing axes (either sign) differ by less than `angle`; pairs with score 0 go."""
-    order = np.argsort(-score, kind="stable")
-    order = order[score[order] > 0]
-    alive = np.ones(len(c), dtype=bool)
-    kept = []
-    cos_angle = np.cos(angle)
-    for i in order:
-        if not alive[i]:
-            continue
-        kept.append(i)
-        alive[(np.linalg.norm(c - c[i], axis=1) < distance) & (np.abs(y @ y[i]) > cos_angle)] = False
-    return np.sort(np.asarray(kept, dtype=np.int64))
-
-
-def _flat_ranges(start: np.ndarray, count: np.ndarray) -> np.ndarray:
-    """Concatenation of arange(start[i], start[i] + count[i])."""
-    offsets = np.repeat(np.cumsum(count) - count, count)
-    return np.repeat(start, count) + (np.arange(int(count.sum())) - offsets)
