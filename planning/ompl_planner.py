@@ -106,6 +106,8 @@ class PlannerConfig:
     range: float = 0.0
     seed: int = 0
     interpolate_step: float = 0.05
+    # Try the direct joint-space move before calling OMPL (off: always plan, e.g. to benchmark a planner).
+    straight_line_first: bool = True
 
     def __post_init__(self):
         self.validate()
@@ -270,7 +272,7 @@ def plan(
 
     # The direct move, nearest goal first: most moves between free configurations need no planner at all.
     for i in sorted(goals, key=lambda i: float(np.linalg.norm(goals[i] - q_start))):
-        if edge_valid(q_start, goals[i]):
+        if config.straight_line_first and edge_valid(q_start, goals[i]):
             return PlanResult(
                 ok=True,
                 path=np.stack([q_start, goals[i]]),

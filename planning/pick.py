@@ -83,6 +83,23 @@ def _offset_along(X: np.ndarray, d_world: np.ndarray) -> np.ndarray:
     return out
 
 
+_FLIP = np.diag([1.0, -1.0, -1.0, 1.0])  # the jaw-swapped twin of a grasp pose (the same physical grasp)
+
+
+def first_valid_configuration(X_WG: np.ndarray, depth: float, q_ref: np.ndarray, is_valid,
+                              ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The arm configuration closest to q_ref, among all IK solutions of the grasp pose and of its jaw-swapped
+    twin, that `is_valid` accepts; with the flip (identity or the twin's 4x4) it used. None when there is none."""
+    candidates = []
+    for flip in (np.eye(4), _FLIP):
+        ik = solve_grasp(X_WG @ flip, depth, q_ref, try_flipped=False)
+        candidates += [(float(np.linalg.norm(q - q_ref)), k, q, flip) for k, q in enumerate(ik.solutions)]
+    for _, _, q, flip in sorted(candidates, key=lambda c: (c[0], c[1])):
+        if is_valid(q):
+            return q, flip
+    return None
+
+
 def _sweep_collides(grasps_W: GraspSet, i: int, points_W: np.ndarray, direction: np.ndarray, distance: float,
                     step: float = 0.01) -> bool:
     """Whether the gripper boxes of grasp i, moved from the grasp along `direction` up to `distance`, hit any
@@ -112,33 +129,30 @@ def select_and_plan(grasps_W: GraspSet, q_now: np.ndarray, scene: PlanningScene,
         approach = X_WG[:3, 0]
         X_pre = _offset_along(X_WG, -config.pregrasp_distance * approach)
         X_lift = _offset_along(X_WG, np.array([0.0, 0.0, config.lift_height]))
-        ik_grasp = solve_grasp(X_WG, depth, q_now)
-        if not ik_grasp.ok:
-            fail("grasp unreachable")
+        pre = first_valid_configuration(X_pre, depth, q_now, scene.is_valid)
+        if pre is None:
+            fail("pre-grasp unreachable or in collision")
             continue
-        flip = np.diag([1.0, -1.0, -1.0, 1.0]) if ik_grasp.flipped else np.eye(4)
-        ik_pre = solve_grasp(X_pre @ flip, depth, ik_grasp.q, try_flipped=False)
-        ik_lift = solve_grasp(X_lift @ flip, depth, ik_grasp.q, try_flipped=False)
-        if not (ik_pre.ok and ik_lift.ok):
-            fail("pre-grasp or lift unreachable")
+        q_pre, flip = pre
+        ik_grasp = solve_grasp(X_WG @ flip, depth, q_pre, try_flipped=False)
+        ik_lift = solve_grasp(X_lift @ flip, depth, q_pre, try_flipped=False) if ik_grasp.ok else ik_grasp
+        if not (ik_grasp.ok and ik_lift.ok):
+            fail("grasp or lift unreachable")
             continue
-        if np.max(np.abs(ik_pre.q - ik_grasp.q)) > 1.0 or np.max(np.abs(ik_lift.q - ik_grasp.q)) > 1.0:
-            fail("pre-grasp or lift needs another arm configuration")
-            continue
-        if not scene.is_valid(ik_pre.q):
-            fail("pre-grasp in collision")
+        if np.max(np.abs(ik_grasp.q - q_pre)) > 1.0 or np.max(np.abs(ik_lift.q - ik_grasp.q)) > 1.0:
+            fail("grasp or lift needs another arm configuration")
             continue
         if _sweep_collides(grasps_W, i, points_W, -approach, config.pregrasp_distance) or _sweep_collides(
                 grasps_W, i, points_W, np.array([0.0, 0.0, 1.0]), config.lift_height):
             fail("approach or lift sweeps the gripper through observed points")
             continue
-        result = plan(q_now, [ik_pre.q], scene.is_valid, scene.edge_valid, ur5e.Q_LOWER, ur5e.Q_UPPER,
+        result = plan(q_now, [q_pre], scene.is_valid, scene.edge_valid, ur5e.Q_LOWER, ur5e.Q_UPPER,
                       config.planner)
         if not result.ok:
             fail(f"planning: {result.reason}")
             continue
-        return SelectionResult(PickPlan(i, X_WG, float(grasps_W.width[i]), ik_pre.q, ik_grasp.q, ik_lift.q,
-                                        result.path, ik_grasp.flipped), "", time.perf_counter() - start, i + 1,
+        return SelectionResult(PickPlan(i, X_WG, float(grasps_W.width[i]), q_pre, ik_grasp.q, ik_lift.q,
+                                        result.path, bool(flip[1, 1] < 0)), "", time.perf_counter() - start, i + 1,
                                failures)
     reason = "no grasp found" if len(grasps_W) == 0 else (
         "no feasible grasp: " + ", ".join(f"{k} x{v}" for k, v in sorted(failures.items())))
