@@ -40,3 +40,27 @@ def test_single_box_ends_in_the_bin(tmp_path):
     plant = parts.station_parts.plant
     p_W = plant.EvalBodyPoseInWorld(plant.GetMyContextFromRoot(context), parts.station_parts.object_bodies[0])
     assert in_bin(p_W.translation()), f"box ended at {p_W.translation()}"
+
+
+def test_selection_reports_why_nothing_was_picked():
+    from flexlog.grasp import GraspSet
+    from planning.collision import PlanningScene
+    from planning.pick import select_and_plan
+
+    scenario = load_scenario("empty")
+    scene = PlanningScene.build(scenario, np.zeros((0, 3)), 0.02)
+    q_home = np.asarray(scenario.robot.q0)
+    points = np.zeros((0, 3))
+    empty = select_and_plan(GraspSet.empty("W"), q_home, scene, points, PickConfig())
+    assert empty.plan is None and empty.reason == "no grasp found"
+    # A top-down grasp 2 m away: no arm configuration reaches its pre-grasp.
+    R = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]])  # approach -z, jaw along x
+    far = GraspSet(R[None], [[2.0, 0.0, 0.05]], [0.04], [0.02], score=[0.9], frame="W")
+    result = select_and_plan(far, q_home, scene, points, PickConfig())
+    assert result.plan is None and "pre-grasp unreachable or in collision x1" in result.reason
+    # The same grasp in front of the robot is planned, with the arm ending above the grasp.
+    near = GraspSet(R[None], [[0.5, 0.0, 0.05]], [0.04], [0.02], score=[0.9], frame="W")
+    ok = select_and_plan(near, q_home, scene, points, PickConfig())
+    assert ok.plan is not None, ok.reason
+    assert np.allclose(ok.plan.path_to_pre[0], q_home) and np.allclose(ok.plan.path_to_pre[-1], ok.plan.q_pre)
+    assert scene.is_valid(ok.plan.q_pre)
