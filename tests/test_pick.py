@@ -64,3 +64,40 @@ def test_selection_reports_why_nothing_was_picked():
     assert ok.plan is not None, ok.reason
     assert np.allclose(ok.plan.path_to_pre[0], q_home) and np.allclose(ok.plan.path_to_pre[-1], ok.plan.q_pre)
     assert scene.is_valid(ok.plan.q_pre)
+
+
+def test_planner_goes_around_an_observed_obstacle_in_the_planning_scene():
+    from planning.collision import PlanningScene
+    from planning.ik import solve_tool_pose
+    from planning.ompl_planner import PlannerConfig, interpolate_path, plan
+    from station import ur5e
+
+    scenario = load_scenario("empty")
+    R_down = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])
+
+    # A wall of 2 cm voxels across the workspace between the two tool positions, 40 cm high.
+    xs, zs = np.arange(0.25, 0.75, 0.02), np.arange(0.01, 0.40, 0.02)
+    wall = np.array([[x, 0.0, z] for x in xs for z in zs])
+    scene = PlanningScene.build(scenario, wall, 0.02)
+    empty = PlanningScene.build(scenario, np.zeros((0, 3)), 0.02)
+
+    def q_at(p, checker, q_ref):
+        X = np.eye(4)
+        X[:3, :3], X[:3, 3] = R_down, p
+        solutions = solve_tool_pose(X, q_ref).solutions  # sorted by distance to q_ref
+        return next(q for q in solutions if checker.is_valid(q))
+
+    q_a = q_at([0.45, -0.25, 0.15], scene, np.asarray(scenario.robot.q0))
+    q_b = q_at([0.45, 0.25, 0.15], scene, q_a)  # the nearby arm configuration: the direct move crosses the wall
+    assert scene.is_valid(q_a) and scene.is_valid(q_b) and not scene.edge_valid(q_a, q_b)
+    result = plan(q_a, [q_b], scene.is_valid, scene.edge_valid, ur5e.Q_LOWER, ur5e.Q_UPPER,
+                  PlannerConfig(time_limit=5.0, seed=1))
+    assert result.ok, result.reason
+    np.testing.assert_allclose(result.path[0], q_a)
+    np.testing.assert_allclose(result.path[-1], q_b)
+    dense = interpolate_path(result.path, 0.05)
+    assert all(scene.is_valid(q) for q in dense)
+    # A goal inside the wall fails with that reason.
+    q_in = q_at([0.45, 0.0, 0.25], empty, q_a)
+    inside = plan(q_a, [q_in], scene.is_valid, scene.edge_valid, ur5e.Q_LOWER, ur5e.Q_UPPER, PlannerConfig())
+    assert not inside.ok and inside.reason == "goal in collision"
