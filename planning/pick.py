@@ -324,7 +324,10 @@ class PickAndPlaceController(LeafSystem):
                 else:
                     q_bin = self._bin_configuration(q_cmd())
                     attached = self._attached_points(mode)
-                    traj = None if q_bin is None else self._plan_joint_move(q_cmd(), q_bin, mode.obstacles, attached)
+                    # The object now travels with the gripper: its old voxels are not obstacles any more.
+                    without_target = obstacle_boxes(mode.points, cfg.collision, ignore_near=[
+                        (mode.plan.X_WG[:3, 3], mode.plan.width / 2 + 0.03)])
+                    traj = None if q_bin is None else self._plan_joint_move(q_cmd(), q_bin, without_target, attached)
                     if traj is None:
                         mode.width_cmd = cfg.open_width
                         finish("failed", "carry to the bin: no collision-free plan")
