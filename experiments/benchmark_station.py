@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.primitives import ConstantVectorSource, TrajectorySource
 from pydrake.trajectories import PiecewisePolynomial
 
 from station.clutter import SettleReport, generate_scene
+from station.drive import drive_station
 from station.kinematics import solve_tool_pose
 from station.scenario import load_scenario
 from station.station import make_station_with_parts
@@ -56,12 +56,7 @@ def bench_scene(seed: int, objects: int, sim_seconds: float) -> dict:
     arm = PiecewisePolynomial.CubicShapePreserving(times, np.column_stack([q0, q_a, q_b, q_a, q_b]),
                                                    zero_end_point_derivatives=True)
     width = PiecewisePolynomial.ZeroOrderHold(times, np.array([[0.085, 0.0, 0.085, 0.0, 0.085]]))
-    builder.Connect(builder.AddSystem(TrajectorySource(arm)).get_output_port(),
-                    station.GetInputPort("ur5e.position"))
-    builder.Connect(builder.AddSystem(TrajectorySource(width)).get_output_port(),
-                    station.GetInputPort("gripper.position"))
-    builder.Connect(builder.AddSystem(ConstantVectorSource([40.0])).get_output_port(),
-                    station.GetInputPort("gripper.force_limit"))
+    drive_station(builder, station, arm, width, 40.0)
     simulator = Simulator(builder.Build())
     simulator.Initialize()
     context = simulator.get_mutable_context()

@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.primitives import ConstantVectorSource, TrajectorySource
 from pydrake.trajectories import PiecewisePolynomial
 
 from station import images
+from station.drive import drive_station
 from station.kinematics import solve_tool_pose
 from station.meshcat_tools import save_replay, start_meshcat
 from station.scenario import Scenario, dump_scenario, load_scenario
@@ -74,12 +74,7 @@ def run(scenario: Scenario, out_dir: Path, use_meshcat: bool = True) -> dict:
     station, parts = make_station_with_parts(scenario, meshcat=meshcat, scene=scene)
     builder.AddNamedSystem("station", station)
     arm_traj, width_traj = _arm_trajectory(parts.plant, np.asarray(scenario.robot.q0))
-    arm_source = builder.AddNamedSystem("arm_script", TrajectorySource(arm_traj))
-    width_source = builder.AddNamedSystem("gripper_script", TrajectorySource(width_traj))
-    force = builder.AddNamedSystem("gripper_force", ConstantVectorSource([scenario.robot.gripper_force0]))
-    builder.Connect(arm_source.get_output_port(), station.GetInputPort("ur5e.position"))
-    builder.Connect(width_source.get_output_port(), station.GetInputPort("gripper.position"))
-    builder.Connect(force.get_output_port(), station.GetInputPort("gripper.force_limit"))
+    drive_station(builder, station, arm_traj, width_traj, scenario.robot.gripper_force0)
     diagram = builder.Build()
 
     simulator = Simulator(diagram)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.primitives import ConstantVectorSource
 
+from station.drive import drive_station
 from station.meshcat_tools import save_replay, start_meshcat
 from station.scenario import load_scenario
 from station.scene import Scene
@@ -36,10 +36,7 @@ def test_replay_html_renders_a_non_blank_scene(tmp_path):
     builder = DiagramBuilder()
     station, parts = make_station_with_parts(scenario, meshcat=meshcat, scene=Scene(settled=True))
     builder.AddSystem(station)
-    for name, value in (("ur5e.position", scenario.robot.q0), ("gripper.position", [0.085]),
-                        ("gripper.force_limit", [40.0])):
-        builder.Connect(builder.AddSystem(ConstantVectorSource(value)).get_output_port(),
-                        station.GetInputPort(name))
+    drive_station(builder, station, scenario.robot.q0, 0.085)
     simulator = Simulator(builder.Build())
     parts.visualizer.StartRecording()
     simulator.AdvanceTo(0.2)

@@ -8,12 +8,12 @@ from pydrake.math import RigidTransform
 from pydrake.multibody.plant import ContactResults
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, PortDataType
-from pydrake.systems.primitives import ConstantVectorSource, TrajectorySource
 from pydrake.systems.sensors import ImageDepth32F, ImageLabel16I, ImageRgba8U
 from pydrake.trajectories import PiecewisePolynomial
 
 from station import images
 from station.clutter import KEEP_MARGIN, generate_scene
+from station.drive import drive_station
 from station.kinematics import solve_tool_pose
 from station.scenario import Scenario, ScenarioError, load_scenario
 from station.scene import Scene, SceneObject, load_scene, save_scene, scene_for
@@ -90,12 +90,7 @@ def test_gripper_holds_a_box_while_the_arm_lifts_20_cm(tmp_path):
     times = [0.0, 1.2, 2.7, 3.5]
     arm = PiecewisePolynomial.FirstOrderHold(times, np.column_stack([q_grasp, q_grasp, q_lift, q_lift]))
     width = PiecewisePolynomial.ZeroOrderHold([0.0, 0.2, 3.5], np.array([[0.085, 0.0, 0.0]]))
-    builder.Connect(builder.AddSystem(TrajectorySource(arm)).get_output_port(),
-                    station.GetInputPort("ur5e.position"))
-    builder.Connect(builder.AddSystem(TrajectorySource(width)).get_output_port(),
-                    station.GetInputPort("gripper.position"))
-    builder.Connect(builder.AddSystem(ConstantVectorSource([40.0])).get_output_port(),
-                    station.GetInputPort("gripper.force_limit"))
+    drive_station(builder, station, arm, width, 40.0)
     diagram = builder.Build()
     simulator = Simulator(diagram)
     context = simulator.get_mutable_context()

@@ -6,7 +6,7 @@ import torch
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.primitives import ConstantValueSource, ConstantVectorSource
+from pydrake.systems.primitives import ConstantValueSource
 from pydrake.systems.sensors import ImageDepth32F
 from rendered import rendered_view
 
@@ -16,6 +16,7 @@ from flexlog.grasp import GraspSet
 from flexlog.guidance import Mask, Uniform
 from flexlog.model import LocalGraspModel, LoGConfig
 from flexlog.system import FlexLoGSystem
+from station.drive import drive_station
 from station.station import make_station
 
 
@@ -58,9 +59,7 @@ def test_wired_to_the_station_camera(detector):
     builder.Connect(station.GetOutputPort("camera0.rgb_image"), flexlog.GetInputPort("rgb_image"))
     guidance = builder.AddSystem(ConstantValueSource(AbstractValue.Make(Uniform(grid_px=40))))
     builder.Connect(guidance.get_output_port(), flexlog.GetInputPort("guidance"))
-    for name, value in (("ur5e.position", scenario.robot.q0), ("gripper.position", [0.085]),
-                        ("gripper.force_limit", [40.0])):
-        builder.Connect(builder.AddSystem(ConstantVectorSource(value)).get_output_port(), station.GetInputPort(name))
+    drive_station(builder, station, scenario.robot.q0, 0.085)
     diagram = builder.Build()
     context = diagram.CreateDefaultContext()
     grasps = diagram.GetSubsystemByName("flexlog").GetOutputPort("grasps_W").Eval(
