@@ -1,11 +1,15 @@
-"""The analytic antipodal baseline on hand-built depth images: a camera looking straight down at a table 0.7 m away,
-with 4 cm cubes on it, ray-cast analytically (no simulator)."""
+"""The analytic antipodal baseline on hand-built depth images (a camera looking straight down at a table 0.7 m away,
+with 4 cm cubes on it, ray-cast analytically, no simulator) and on one small scene rendered by the station (oblique
+camera, D435i noise), scored there with the GraspNet metric."""
 
 import numpy as np
 import pytest
+from rendered import rendered_view
+from scipy.spatial import cKDTree
 
 from flexlog.baselines import AntipodalConfig, AntipodalDetector
 from flexlog.baselines.antipodal import _top_after_nms
+from flexlog.evaluation import SceneObjects, evaluate_scene, scene_point_cloud
 from flexlog.geometry import DepthError, Intrinsics, depth_to_points, project
 from flexlog.grasp import GraspSet, nms, rotation_from_angles
 from flexlog.gripper import GripperModel, check_grasps
@@ -256,9 +260,41 @@ def test_empty_target_gives_no_grasp(detector, cube_scene):
     assert "mask is empty" in detector.last_reason
 
 
-@pytest.mark.parametrize("field, value", [("n_samples", 0), ("voxel", 0.0), ("normal_knn", 2), ("depths", []),
+@pytest.mark.parametrize("field, value", [("n_samples", 0), ("voxel", 0.0), ("normal_radius", 0.0), ("depths", []),
                                           ("max_width", 0.005), ("max_contact_angle", 2.0), ("approach_weight", 1.5),
                                           ("voxel", float("nan")), ("n_angles", 1.5)])
 def test_config_is_validated(field, value):
     with pytest.raises(ValueError, match=field):
         AntipodalConfig(**{field: value})
+
+
+def test_a_fixture_beside_the_cube_gets_no_grasp(detector):
+    """A block 36 cm wide and tall (a bin, a robot's base: wider and taller than anything to pick) is left alone;
+    the cube beside it still gets its grasps."""
+    wall = ((-0.25, 0.05), 0.1)
+    depth = np.minimum(render([CUBE]), render([wall], size=0.36))
+    grasps = detector.detect(depth, K, seed=0)
+    assert_best_grasp_on_cube(grasps)
+    assert np.all(np.hypot(grasps.t[:, 0] - CUBE[0][0], grasps.t[:, 1] - CUBE[0][1]) < 0.04)
+
+
+def test_grasps_on_a_rendered_station_scene_lie_on_the_objects():
+    """The station's oblique camera with its noise model on a small pile: grasps come from above onto the objects
+    (none on the table, the bin or the robot) and score AP > 0. Ground truth is used for checking only."""
+    _, view, intrinsics = rendered_view()
+    detector = AntipodalDetector()
+    grasps = detector.detect(view.depth, intrinsics, X_WC=view.X_WC, seed=0)
+    assert len(grasps) >= 10 and grasps.frame == "W"
+    assert np.all(grasps.approach[:, 2] < -0.4), "from above"
+    np.testing.assert_allclose(grasps.R[:, 2, 1], 0.0, atol=0.05)  # closing axes parallel to the table (z = 0)
+    truth = SceneObjects(meshes=[o.mesh for o in view.objects], poses=[o.X_WO for o in view.objects],
+                         object_ids=[o.label for o in view.objects], frame="W")
+    distance, _ = cKDTree(scene_point_cloud(truth).points).query(grasps.t)
+    assert np.all(distance < 0.03), "every grasp centre lies at an object"
+    result = evaluate_scene(grasps, truth)
+    assert result.ap > 0.1
+    best = slice(0, 5)
+    assert not result.empty[0] and np.count_nonzero(result.empty[best]) <= 1, "an object between the fingers"
+    assert result.quality[0] > 0 and np.count_nonzero(result.quality[best] > 0) >= 3
+    again = detector.detect(view.depth, intrinsics, X_WC=view.X_WC, seed=0)
+    assert_grasps_equal(grasps, again)

@@ -4,58 +4,66 @@
     grasps_W = detector.detect(depth, intrinsics, X_WC=X_WC)   # ranked GraspSet; detector.last_timings per stage
 
 The classic hand-written sampler (as in the MIT manipulation course's clutter clearing: sample points on the
-objects, close the jaws across them, turn the gripper about the closing axis, reject collisions, score
-antipodality), made to work on what one oblique depth image of a pile on a table shows. Geometry is computed in
-the camera frame C (x right, y down, z forward, metres) and in a table frame T fitted to the image (below); every
-random choice comes from `seed`. Nothing but the depth image (and the intrinsics) is used: no labels, no poses.
+objects, estimate the surface normals, close the jaws along them, turn the gripper about the closing axis, reject
+collisions, score antipodality), made to work on what one oblique depth image of a pile on a table shows. Nothing
+but the depth image (and the intrinsics) is used: no labels, no poses; every random choice comes from `seed`.
+Geometry is computed in the camera frame C (x right, y down, z forward, metres) and in a table frame T fitted to
+the image (step 2), where grasps come from above: top-down, or turned from it about the closing axis.
 
 1. Cloud. An edge-preserving mean over (2 `smoothing_px` + 1)^2 valid pixels takes the sensor noise off surfaces
    (a pixel keeps its raw depth where the mean differs by more than `smoothing_tolerance`, i.e. at depth jumps).
    The smoothed pixels are back-projected and averaged per `voxel` cube.
-2. Table. The dominant plane of the voxels (RANSAC, `plane_iterations` hypotheses from three voxels each,
-   inliers within `plane_threshold`, refitted by least squares), its normal n turned toward the camera. T has
-   axes (e1, e2, n) with e1 the camera's x axis in the plane; height = distance above the plane. Without such a
-   plane (it must hold `min_plane_share` of the voxels) the heights are measured toward the camera from the
-   farthest voxel (the image itself is the height map).
+2. Table. The dominant plane of the voxels (RANSAC: `plane_iterations` planes through three random voxels,
+   inliers within `plane_threshold`, the best refitted by least squares), its normal n turned toward the camera.
+   T has axes (e1, e2, n), e1 along the camera's x axis; "height" is the distance above the plane. Without such a
+   plane (it must hold `min_plane_share` of the voxels) heights are measured toward the camera from the farthest
+   voxel: the depth image itself is the height map.
 3. Objects. Voxels higher than `min_object_height` are grouped into connected clusters (`cluster_link` cells,
-   26-neighbours). Clusters wider than `max_cluster_width` across (the smaller principal extent of their
-   footprint) or rising above `max_cluster_height` are fixtures, not things to pick (a bin, the robot's base);
-   clusters of fewer than `min_cluster_voxels` are specks of noise. Seeds are drawn on the remaining voxels.
+   26-neighbours). A cluster wider across than `max_cluster_width` (the smaller principal extent of its
+   footprint) or rising above `max_cluster_height` is a fixture, not something to pick (a bin, the robot's base);
+   one of fewer than `min_cluster_voxels` is a speck of noise.
 4. Height map. The pixels' heights rasterised into `cell` squares of the table plane (the highest point per
-   cell), small holes filled from their lowest known neighbours, unseen cells at table height, cells that the
-   camera does not see at all (outside the image) blocked. Its gradient (Gaussian-smoothed, one cell) points
-   uphill, across the footprint's outline: the outward normal of a side face is minus the gradient there.
+   cell), small holes filled from their lowest known neighbours, unseen cells (shadows behind objects) at table
+   height, cells the camera cannot see at all (outside the image) blocked. Smoothed over `normal_radius`, its
+   gradient points uphill across the objects' outlines (the outline normals).
 5. Seeds: at most `n_samples` object voxels, at most one per `seed_spacing` square of the table plane (spread
-   evenly over all objects, large ones do not take every seed), in random order; with target-oriented guidance
-   only voxels on the target mask.
-6. Chords. Through each seed, `n_angles` closing directions y (a half turn in the table plane) and a top-down
-   approach x = -n. The height profile along y through the seed (the highest of a few parallel lines across the
-   finger height) gives the cross-section the jaws would close on: the run of the profile above a level around
-   the seed is the object's chord, its middle the grasp centre. The origin height h (where the jaws meet the
-   object) is the chord's mid height, kept at least `finger_clearance` + depth above what lies under the fingers
-   (the deepest of `depths` that fits), at most 2 cm - `palm_clearance` below the top (the palm sits 2 cm behind
-   the origin) and below the seed. The chord at h gives the contacts; width = chord + 2 `width_margin`
-   (at most `max_width`, at least `min_width`); the fingers' columns beside the chord must be clear down to
-   their tips.
-7. Antipodal quality. At each contact, the surface normal: the PCA normal (`normal_radius`, at most
-   `normal_knn` neighbours) of the observed voxels there when the camera sees that side, else the height
-   map's outline normal (a wall hidden behind the object is taken as vertical). antipodal = min over both
-   contacts of cos(normal, closing line), kept when >= cos(`max_contact_angle`) (the grasp holds for friction
-   >= tan(acos(antipodal))).
-8. Approaches. The top-down grasp and its copies turned about the closing axis by each of `tilts` (other
-   approaches into the same contacts, for clutter around the object); kept when the approach comes from the
-   camera side, x . ray >= cos(`max_approach_angle`).
-9. Score = antipodal x ((1 - approach_weight) + approach_weight cos(tilt)) x (0.8 + 0.2 depth / max(depths))
-   x clearance, where clearance (in (0.5, 1]) prefers fingers with room beside them.
-10. Collisions, with the GraspNet gripper boxes of `flexlog.gripper`: every candidate against the voxels, boxes
-   grown by `collision_clearance` (`check_grasps`; also rejects grasps with fewer than `min_points_between` voxels
-   between the fingers) and against the fitted table plane; then, inside the NMS walk, each grasp that would be
-   kept against every observed pixel of the raw depth image under it. With target-oriented guidance, only
+   evenly over all objects), in random order; with target-oriented guidance only voxels on the target mask.
+6. Chords. Through each seed, `n_angles` closing directions y over a half turn in the table plane. The height
+   profile along y through the seed and `_SLAB_LINES` - 1 parallel lines across the finger height (the slab: the
+   highest of them) is the cross-section the jaws close on. The slab's run around the seed at its mid height
+   gives the object's top under the palm and what lies beside it under the fingers; the origin height h (where
+   the jaws meet the object) is their mid height, but at most 2 cm - `palm_clearance` below the top (the palm sits
+   `GripperModel.back`, 2 cm, behind the origin) and at least `finger_clearance` below the seed. Of `depths`,
+   the one whose fingers clear and overlap the object by nearest `grip_overlap` (fingertips at h - depth):
+   everything of the slab higher than the fingertips less `finger_clearance` forms one run around the seed, the
+   fingers close outside it (width = run + 2 `width_margin`, at most `max_width`, at least `min_width`), nothing
+   beside the run under the fingers reaches that high and the palm clears the top. The contacts are the ends of
+   the centre line's run at h; the fingers' run may pass them by a round object's bulge below h only (`_BULGE`;
+   more is another object between the fingers).
+7. Normals and antipodal quality. The normal at each contact: the outline normal of the height map (step 4), tilted
+   by the surface's slope along y (how far the centre line's runs `_SLOPE_RISE` below and above h reach beyond
+   each other; a wall reaches within a cell). A hidden side behind an object shows as a wall (the shadow is at
+   table height). antipodal = min over both contacts of cos(normal, closing line). The jaw is aligned with the
+   normals (y turned to the mean inward outline normal of the two contacts) and the chord is cut again along it;
+   kept when antipodal >= cos(`max_contact_angle`) (the grasp holds for friction >= tan(acos(antipodal))) and
+   support >= `_MIN_SUPPORT`, the share of the slab's lines on which the object reaches both contacts (a contact
+   at a corner or at the end of a ridge is held by part of the finger pad only).
+8. Approaches. The top-down grasp (approach x = -n) and its copies turned about the closing axis by each of
+   `tilts`, each with the deepest depth (at most the top-down one) whose tilted fingertips still clear; kept when
+   the approach comes from the camera side, x . ray >= cos(`max_approach_angle`). (Chords within 2 mm and 3 deg
+   of a better one, which neighbouring seeds often cut, are dropped before.)
+9. Score = antipodal^2 x support x ((1 - approach_weight) + approach_weight cos(tilt)), in (0, 1].
+10. Collisions, with the GraspNet gripper boxes of `flexlog.gripper`: every candidate against the table plane
+   (exact), then, lazily inside the NMS walk (in score order: a candidate suppressed before its turn is never
+   checked): against the voxels off the table, boxes grown by `collision_clearance` (`check_grasps`;
+   also rejects grasps with fewer than `min_points_between` voxels between the fingers), and each grasp that
+   would be kept against every observed pixel off the table in the raw depth image under it (table pixels scatter
+   around the plane by the sensor noise: the plane test stands for them). With target-oriented guidance, only
    origins that project into the target mask. Greedy NMS (GraspNet's 3 cm / 30 deg) and the `max_grasps` best.
 
-Not modelled: occluded space (a finger may go where the camera cannot see; behind an object the table is
-assumed), overhangs (the height map is 2.5-D: a flared bowl's wall below its rim is invisible from above), side
-approaches and grasps whose closing axis is not parallel to the table, and the friction coefficient itself (the
+Not modelled: occluded space (a finger may go where the camera cannot see: behind an object the table is
+assumed), overhangs (the height map is 2.5-D: the wall of a flared bowl below its rim cannot be seen from above),
+approaches from the side and closing axes not parallel to the table, and the friction coefficient itself (the
 score is the cone angle).
 """
 
@@ -65,19 +73,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage
-from scipy.spatial import cKDTree
 
 from flexlog.geometry import DepthError, Intrinsics, check_depth, project, valid_depth_mask
 from flexlog.grasp import DEFAULT_HEIGHT, GraspSet, rotation_angle_between
 from flexlog.gripper import GripperModel, check_grasps, collides_with_plane, gripper_boxes
 from flexlog.guidance import GuidanceRequest, Heatmap, Uniform, select_centres
 
-_DEBUG = None  # TEMP
-_SLAB_LINES = 5
-_BULGE = 0.015  # the fingers' run may reach this far (m) past a contact (the object widening below the contacts)
-_SLOPE_RISE = 0.005  # height step (m) over which a contact's surface slope is measured  # parallel profile lines across the finger height
-_STEEP = 0.7  # an observed normal this far from the table normal (|cos|) is a side face's
-_PALM_BACK = 0.02  # the palm starts this far behind the grasp origin (GraspNet's gripper, GripperModel.back)
+_SLAB_LINES = 5  # profile lines across the finger height
+_BULGE = 0.015  # m, how far the fingers' run may pass a contact (an object widening below the contacts)
+_SLOPE_RISE = 0.005  # m, height step over which a contact's surface slope is measured
+_SAME_CENTRE, _SAME_ANGLE = 0.002, float(np.deg2rad(3.0))  # closer candidates (m, rad) are duplicates
+_MIN_SUPPORT = 0.5  # candidates held by less of the finger pad are dropped
+_CHECK_BLOCK = 256  # candidates voxel-checked at once, in score order
 
 
 @dataclass
@@ -88,21 +95,21 @@ class AntipodalConfig:
     voxel: float = 0.004  # voxel edge of the downsampled cloud
     seed_spacing: float = 0.006  # at most one seed per square of this edge in the table plane
     cell: float = 0.0025  # height-map cell edge
-    normal_radius: float = 0.01  # PCA neighbourhood radius of the contact normals
-    normal_knn: int = 30  # at most this many neighbours per normal
+    normal_radius: float = 0.0025  # the height map is smoothed over this (Gaussian sigma) for its outline normals
     n_angles: int = 12  # closing directions over a half turn in the table plane
-    tilts: list[float] = field(default_factory=lambda: [0.0, 0.55, -0.55, 1.05, -1.05])  # approach turns (rad)
-    # about the closing axis, away from top-down
-    depths: list[float] = field(default_factory=lambda: [0.01, 0.02, 0.03])  # fingertip reach past the origin
+    tilts: list[float] = field(default_factory=lambda: [0.0, 0.55, -0.55, 1.05, -1.05])  # approaches turned from
+    # top-down about the closing axis
+    depths: list[float] = field(default_factory=lambda: [0.005, 0.01, 0.02])  # fingertip reach past the origin
+    grip_overlap: float = 0.02  # wanted overlap of the fingers with the object, from its top to the fingertips
     min_width: float = 0.01
     max_width: float = 0.085  # the 2F-85's stroke
-    width_margin: float = 0.003  # clearance added on each side of the contacts
-    max_contact_angle: float = float(np.deg2rad(47.0))  # contact normals within this of the closing line
+    width_margin: float = 0.003  # clearance added on each side of what lies between the fingers
+    max_contact_angle: float = float(np.deg2rad(40.0))  # contact normals within this of the closing line
     max_approach_angle: float = float(np.deg2rad(75.0))  # approach within this of the viewing ray
     approach_weight: float = 0.2  # score factor (1 - a) + a cos(tilt): a small preference for top-down
     plane_threshold: float = 0.006  # RANSAC inlier distance of the table plane
     plane_iterations: int = 100
-    min_plane_share: float = 0.1  # the plane must hold this share of the voxels
+    min_plane_share: float = 0.1  # the table plane must hold this share of the voxels
     min_object_height: float = 0.008  # voxels higher than this above the table belong to objects
     cluster_link: float = 0.012  # cell edge of the object clustering grid
     min_cluster_voxels: int = 15  # smaller clusters are noise
@@ -136,31 +143,32 @@ class AntipodalConfig:
             value = getattr(self, name)
             return isinstance(value, int) and not isinstance(value, bool)
 
-        for name in ("n_samples", "normal_knn", "n_angles", "plane_iterations", "min_cluster_voxels"):
+        def positive_list(name: str, limit: float) -> bool:
+            values = getattr(self, name)
+            return isinstance(values, list | tuple) and len(values) > 0 and all(
+                isinstance(v, int | float) and not isinstance(v, bool) and np.isfinite(v) and 0 < v <= limit
+                for v in values)
+
+        for name in ("n_samples", "n_angles", "plane_iterations", "min_cluster_voxels"):
             check(name, integer(name) and getattr(self, name) >= 1, "an integer >= 1")
-        check("normal_knn", self.normal_knn >= 3, ">= 3 (a plane needs three points)")
-        check("smoothing_px", integer("smoothing_px") and 0 <= self.smoothing_px <= 10, "an integer in [0, 10] (pixels)")
+        check("smoothing_px", integer("smoothing_px") and 0 <= self.smoothing_px <= 10,
+              "an integer in [0, 10] (pixels)")
         check("min_points_between", integer("min_points_between") and self.min_points_between >= 0, "an integer >= 0")
         for name in ("voxel", "seed_spacing", "cell", "normal_radius", "min_width", "max_width", "nms_distance",
                      "plane_threshold", "min_object_height", "cluster_link", "max_cluster_width",
                      "max_cluster_height"):
             check(name, finite(name) and getattr(self, name) > 0, "> 0 (metres)")
-        check("cell", self.cell <= 0.02, "<= 0.02 m (a height-map cell)")
+        check("cell", self.cell <= 0.02, "<= 0.02 (metres; a height-map cell)")
         check("max_width", self.max_width > self.min_width, "> min_width")
         for name in ("width_margin", "smoothing_tolerance", "collision_clearance", "finger_clearance",
-                     "palm_clearance"):
+                     "palm_clearance", "grip_overlap"):
             check(name, finite(name) and getattr(self, name) >= 0, ">= 0 (metres)")
         check("width_margin", self.min_width + 2 * self.width_margin < self.max_width,
               "small enough that min_width + 2 x width_margin < max_width")
-        check("palm_clearance", self.palm_clearance < _PALM_BACK, f"< {_PALM_BACK} m (the palm's distance)")
-        depths = self.depths
-        check("depths", isinstance(depths, list | tuple) and len(depths) > 0
-              and all(isinstance(d, int | float) and np.isfinite(d) and 0 < d <= 0.1 for d in depths),
-              "a non-empty list of depths in (0, 0.1] m")
-        tilts = self.tilts
-        check("tilts", isinstance(tilts, list | tuple) and len(tilts) > 0
-              and all(isinstance(b, int | float) and np.isfinite(b) and abs(b) < np.pi / 2 for b in tilts),
-              "a non-empty list of angles in (-pi/2, pi/2) rad")
+        check("depths", positive_list("depths", 0.1), "a non-empty list of depths in (0, 0.1] m")
+        check("tilts", isinstance(self.tilts, list | tuple) and len(self.tilts) > 0 and all(
+            isinstance(b, int | float) and not isinstance(b, bool) and np.isfinite(b) and abs(b) < np.pi / 2
+            for b in self.tilts), "a non-empty list of angles in (-pi/2, pi/2) rad")
         check("max_contact_angle", finite("max_contact_angle") and 0 < self.max_contact_angle < np.pi / 2,
               "in (0, pi/2) rad")
         check("max_approach_angle", finite("max_approach_angle") and 0 <= self.max_approach_angle <= np.pi / 2,
@@ -173,14 +181,18 @@ class AntipodalConfig:
 class AntipodalDetector:
     """Ranked antipodal grasps from one depth image (plain Python; no learning, no Drake).
 
-    `last_timings`: seconds per stage of the latest `detect` (guidance, cloud, normals, sampling, collision, nms,
-    total); `last_reason`: why it returned no grasp ("" otherwise).
+    `last_timings`: seconds per stage of the latest `detect` (guidance, cloud: smoothing, voxels and table plane;
+    normals: objects and height map; sampling: seeds, chords and candidates; collision; nms; total);
+    `last_reason`: why it returned no grasp ("" otherwise).
     """
 
     def __init__(self, config: AntipodalConfig | None = None, gripper: GripperModel | None = None):
         self.config = config if config is not None else AntipodalConfig()
         self.config.validate()
         self.gripper = gripper if gripper is not None else GripperModel()
+        if self.config.palm_clearance >= self.gripper.back:
+            raise ValueError(f"AntipodalConfig.palm_clearance must be < the gripper's back ({self.gripper.back} m), "
+                             f"got {self.config.palm_clearance!r}")
         self.last_timings: dict[str, float] = {}
         self.last_reason = ""
 
@@ -242,40 +254,47 @@ class AntipodalDetector:
         scene.build_height_map(cfg)
         lap("normals")
         seeds = eligible[_spread(scene.uvh[eligible, :2], cfg.seed_spacing, cfg.n_samples, rng)]
-        grasps = _candidates(scene, seeds, cfg)
+        grasps = _candidates(scene, seeds, cfg, self.gripper)
         lap("sampling")
         if len(grasps) == 0:
             return finish(GraspSet.empty(frame), "no antipodal chord fits the gripper")
-        free = self._voxel_free(scene.points[scene.off_table], grasps)
-        free &= ~collides_with_plane(grasps, scene.p0, scene.n, self.gripper)
-        grasps = grasps.take(np.flatnonzero(free))
+        grasps = grasps.take(np.flatnonzero(~collides_with_plane(grasps, scene.p0, scene.n, self.gripper)))
         if target_mask is not None:
             grasps = grasps.take(np.flatnonzero(_in_mask(grasps.t, intrinsics, target_mask)))
         lap("collision")
         if len(grasps) == 0:
-            return finish(GraspSet.empty(frame), "every candidate collides with the observed points or is empty"
-                          if target_mask is None else "no collision-free grasp on the target")
-        exact_time = 0.0
+            return finish(GraspSet.empty(frame), "every candidate reaches into the table"
+                          if target_mask is None else "no candidate on the target")
+        check_time = 0.0
+        voxels = scene.points[scene.off_table]
         observed = _ObservedPoints(raw, valid & ~scene.table_pixels(raw, cfg), intrinsics)
+        voxel_free = np.zeros(len(grasps), dtype=bool)
+        checked = np.zeros(len(grasps), dtype=bool)
 
-        def observed_free(candidates: GraspSet, j: int) -> bool:
-            nonlocal exact_time
+        def collision_free(candidates: GraspSet, j: int) -> bool:
+            """The voxel check (for a block of candidates from j on, in score order), then the exact one."""
+            nonlocal check_time
             tic = time.perf_counter()
-            free = observed.free(candidates, j, self.gripper)
-            exact_time += time.perf_counter() - tic
+            if not checked[j]:
+                block = np.arange(j, min(j + _CHECK_BLOCK, len(candidates)))
+                block = block[~checked[block]]
+                voxel_free[block] = self._voxel_free(voxels, candidates.take(block))
+                checked[block] = True
+            free = bool(voxel_free[j]) and observed.free(candidates, j, self.gripper)
+            check_time += time.perf_counter() - tic
             return free
 
-        grasps = _top_after_nms(grasps, cfg.nms_distance, cfg.nms_angle, int(max_grasps), observed_free)
+        grasps = _top_after_nms(grasps, cfg.nms_distance, cfg.nms_angle, int(max_grasps), collision_free)
         lap("nms")
-        timings["collision"] += exact_time
-        timings["nms"] -= exact_time
+        timings["collision"] += check_time
+        timings["nms"] -= check_time
         return finish(grasps, "" if len(grasps) or max_grasps == 0 else
-                      "every candidate collides with the observed points")
+                      "every candidate collides with the observed points or is empty")
 
     def _voxel_free(self, points: np.ndarray, grasps: GraspSet) -> np.ndarray:
         """(K,) bool: no voxel point in the gripper boxes grown by `collision_clearance`, fingertips shortened by
-        half a voxel, and not empty. Near an object's foot a voxel mixes side and table points and its centroid
-        stands off the side face: the fingertips there are left to the exact pixel check of the NMS walk."""
+        half a voxel, and not empty. (At an object's foot a voxel mixes side and table points and its centroid
+        stands off the side face: the fingertips there are left to the exact pixel check.)"""
         cfg, g = self.config, self.gripper
         grown = dataclasses.replace(g, finger_width=g.finger_width + cfg.collision_clearance,
                                     palm_depth=g.palm_depth + cfg.collision_clearance)
@@ -303,7 +322,8 @@ class AntipodalDetector:
 
 class _Scene:
     """One depth image seen from the table: voxels `points` (M, 3) in C, the table plane (point `p0`, unit normal
-    `n` toward the camera), `basis` (rows e1, e2, n in C) and every voxel's table coordinates `uvh` (M, 3)."""
+    `n` toward the camera; `has_plane` False when none was found), `basis` (rows e1, e2, n in C), the voxels' and
+    pixels' table coordinates `uvh` (M, 3) and `pixel_uvh` (u, v, height), `off_table` (M,) bool."""
 
     def __init__(self, depth: np.ndarray, valid: np.ndarray, intrinsics: Intrinsics, cfg: AntipodalConfig,
                  rng: np.random.Generator):
@@ -314,7 +334,8 @@ class _Scene:
                                   (self.v.astype(np.float32) - np.float32(k.cy)) * (z / np.float32(k.fy)), z])
         self.points, self.voxel_of, self.voxel_count = _voxelize(pixels, cfg.voxel)
         plane = _fit_plane(self.points, cfg, rng)
-        if plane is None:  # no table: heights toward the camera from the farthest voxel
+        self.has_plane = plane is not None
+        if plane is None:  # heights toward the camera from the farthest voxel
             n, p0 = np.array([0.0, 0.0, -1.0]), np.array([0.0, 0.0, float(self.points[:, 2].max())])
         else:
             n, p0 = plane
@@ -322,12 +343,11 @@ class _Scene:
         if np.linalg.norm(e1) < 0.3:
             e1 = np.array([0.0, 1.0, 0.0]) - n[1] * n
         e1 /= np.linalg.norm(e1)
-        self.n, self.p0, self.has_plane = n, p0, plane is not None
+        self.n, self.p0 = n, p0
         self.basis = np.stack([e1, np.cross(n, e1), n])
         self.uvh = _to_table(self.points, p0, self.basis)
         self.pixel_uvh = _to_table(pixels, p0, self.basis)
-        self.tree: cKDTree | None = None
-        # On the table: left to the exact plane test (raw table points scatter by the sensor noise around it).
+        # Table voxels are left to the exact plane test (they scatter around it by the sensor noise).
         self.off_table = self.uvh[:, 2] > cfg.plane_threshold if self.has_plane else np.ones(len(self.uvh), bool)
 
     def table_pixels(self, depth: np.ndarray, cfg: AntipodalConfig) -> np.ndarray:
@@ -346,12 +366,12 @@ class _Scene:
         return np.bincount(self.voxel_of, weights=flags, minlength=len(self.points)) / self.voxel_count
 
     def find_objects(self, cfg: AntipodalConfig) -> np.ndarray:
-        """(M,) bool: the voxels of graspable objects (module docstring, step 3); sets `objects`."""
+        """(M,) bool: the voxels of graspable objects (module docstring, step 3); also kept as `objects`."""
         above = np.flatnonzero(self.uvh[:, 2] > cfg.min_object_height)
         self.objects = np.zeros(len(self.points), dtype=bool)
         if len(above) == 0:
-            return self.objects
-        uvh = self.uvh[above]
+            return self.objects.copy()
+        uvh = self.uvh[above].astype(np.float64)
         cells = np.floor(uvh / cfg.cluster_link).astype(np.int64)
         cells -= cells.min(axis=0)
         grid = np.zeros(cells.max(axis=0) + 1, dtype=bool)
@@ -361,16 +381,12 @@ class _Scene:
         size = np.bincount(label, minlength=count)
         top = np.zeros(count)
         np.maximum.at(top, label, uvh[:, 2])
-        # Smaller principal extent of each cluster's footprint, from its 2-D covariance.
-        moments = [np.bincount(label, weights=w, minlength=count) for w in
-                   (uvh[:, 0], uvh[:, 1], uvh[:, 0] ** 2, uvh[:, 1] ** 2, uvh[:, 0] * uvh[:, 1])]
-        mu, mv = moments[0] / np.maximum(size, 1), moments[1] / np.maximum(size, 1)
-        cuu = moments[2] / np.maximum(size, 1) - mu * mu
-        cvv = moments[3] / np.maximum(size, 1) - mv * mv
-        cuv = moments[4] / np.maximum(size, 1) - mu * mv
-        angle = 0.5 * np.arctan2(2 * cuv, cuu - cvv)  # major axis
-        minor_u, minor_v = -np.sin(angle), np.cos(angle)
-        across = (uvh[:, 0] - mu[label]) * minor_u[label] + (uvh[:, 1] - mv[label]) * minor_v[label]
+        # The smaller principal extent of each cluster's footprint, across its 2-D covariance's major axis.
+        u, v = uvh[:, 0], uvh[:, 1]
+        mean_u, mean_v, uu, vv, uv = (np.bincount(label, weights=w, minlength=count) / np.maximum(size, 1)
+                                      for w in (u, v, u * u, v * v, u * v))
+        major = 0.5 * np.arctan2(2 * (uv - mean_u * mean_v), (uu - mean_u**2) - (vv - mean_v**2))
+        across = -(u - mean_u[label]) * np.sin(major[label]) + (v - mean_v[label]) * np.cos(major[label])
         lo, hi = np.full(count, np.inf), np.full(count, -np.inf)
         np.minimum.at(lo, label, across)
         np.maximum.at(hi, label, across)
@@ -379,41 +395,36 @@ class _Scene:
         return self.objects.copy()
 
     def build_height_map(self, cfg: AntipodalConfig) -> None:
-        """The height map over the objects' footprint (module docstring, step 4): `height` (I, J), `blocked`
-        (I, J) bool, gradients `grad_u`, `grad_v` (I, J) in metres per metre, `origin` (2,) of cell (0, 0)."""
-        c = cfg.cell
-        reach = cfg.max_width / 2 + 0.03  # a profile's half length, beyond the outermost seed
-        lo = self.uvh[self.objects, :2].min(axis=0) - reach
-        hi = self.uvh[self.objects, :2].max(axis=0) + reach
-        shape = (np.ceil((hi - lo) / c).astype(np.int64) + 1)
-        self.origin, self.cell = lo, c
+        """The height map over the objects' footprint (module docstring, step 4): `height` (I, J) float32 with
+        `inf` where blocked, gradients `grad_u`, `grad_v` (I, J) (m/m) of the smoothed map, `origin` (2,) of cell
+        (0, 0) in the table plane, `cell` its edge."""
+        c = self.cell = cfg.cell
+        reach = cfg.max_width / 2 + 0.03  # a profile's half length and then some, past the outermost seed
+        lo = self.uvh[self.objects, :2].min(axis=0).astype(np.float64) - reach
+        hi = self.uvh[self.objects, :2].max(axis=0).astype(np.float64) + reach
+        shape = np.ceil((hi - lo) / c).astype(np.int64) + 1
+        self.origin = lo
         ij = np.floor((self.pixel_uvh[:, :2] - lo) / c).astype(np.int64)
         inside = np.all((ij >= 0) & (ij < shape), axis=1)
-        flat = ij[inside, 0] * shape[1] + ij[inside, 1]
         height = np.full(int(shape[0] * shape[1]), -np.inf, dtype=np.float32)
-        np.maximum.at(height, flat, self.pixel_uvh[inside, 2].astype(np.float32))
+        np.maximum.at(height, ij[inside, 0] * shape[1] + ij[inside, 1], self.pixel_uvh[inside, 2])
         height = height.reshape(shape)
-        self.observed = np.isfinite(height)
         for _ in range(2):  # holes: the lowest known neighbour (does not grow objects into their shadows)
             known = np.isfinite(height)
-            lowest = -ndimage.maximum_filter(np.where(known, -height, -np.inf), size=3)
-            height = np.where(known, height, lowest)
+            height = np.where(known, height, -ndimage.maximum_filter(np.where(known, -height, -np.inf), size=3))
         height = np.where(np.isfinite(height), height, 0.0).astype(np.float32)
-        # Cells the camera cannot see (their table point projects outside the image) hold anything.
+        smooth = ndimage.gaussian_filter(height, cfg.normal_radius / c)
+        self.grad_u = np.gradient(smooth, axis=0) / np.float32(c)
+        self.grad_v = np.gradient(smooth, axis=1) / np.float32(c)
+        # Cells whose table point projects outside the image may hold anything: blocked.
         gi, gj = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
         centres = np.stack([lo[0] + (gi.ravel() + 0.5) * c, lo[1] + (gj.ravel() + 0.5) * c], axis=1)
         p = self.p0 + centres @ self.basis[:2]
         k = self.intrinsics
         with np.errstate(divide="ignore", invalid="ignore"):
-            pu = k.fx * p[:, 0] / p[:, 2] + k.cx
-            pv = k.fy * p[:, 1] / p[:, 2] + k.cy
+            pu, pv = k.fx * p[:, 0] / p[:, 2] + k.cx, k.fy * p[:, 1] / p[:, 2] + k.cy
         seen = (p[:, 2] > 0) & (pu >= -0.5) & (pu < k.width - 0.5) & (pv >= -0.5) & (pv < k.height - 0.5)
-        self.blocked = ~seen.reshape(shape)
-        self.height = height
-        smooth = ndimage.gaussian_filter(height, 1.0)
-        self.grad_u = np.gradient(smooth, axis=0) / np.float32(c)
-        self.grad_v = np.gradient(smooth, axis=1) / np.float32(c)
-        self.profile_height = np.where(self.blocked, np.float32(np.inf), height)
+        self.height = np.where(seen.reshape(shape), height, np.float32(np.inf))
 
     def cells(self, uv: np.ndarray) -> np.ndarray:
         """Flat height-map indices of table-plane points uv (..., 2), clipped to the map."""
@@ -421,24 +432,6 @@ class _Scene:
         i = np.clip(np.floor((uv[..., 0] - self.origin[0]) / self.cell).astype(np.int64), 0, shape[0] - 1)
         j = np.clip(np.floor((uv[..., 1] - self.origin[1]) / self.cell).astype(np.int64), 0, shape[1] - 1)
         return i * shape[1] + j
-
-    def contact_normals(self, contacts: np.ndarray, cfg: AntipodalConfig) -> tuple[np.ndarray, np.ndarray]:
-        """PCA normals (N, 3), in C and oriented toward the camera, of the object voxels near contact points
-        (N, 3) in C, and (N,) bool: a voxel lies within one voxel edge of the contact (that side is seen)."""
-        if self.tree is None:
-            self.object_index = np.flatnonzero(self.objects)
-            self.tree = cKDTree(self.points[self.object_index])
-        dist, nearest = self.tree.query(contacts, k=1, distance_upper_bound=1.5 * cfg.voxel, workers=-1)
-        seen = np.isfinite(dist)
-        normals = np.zeros((len(contacts), 3))
-        if seen.any():
-            unique, inverse = np.unique(nearest[seen], return_inverse=True)
-            query = self.points[self.object_index[unique]]
-            n, ok = _pca_normals(self.points[self.object_index], self.tree, query, cfg.normal_radius,
-                                 cfg.normal_knn)
-            normals[seen] = n[inverse]
-            seen[np.flatnonzero(seen)[~ok[inverse]]] = False
-        return normals, seen
 
 
 def _to_table(points: np.ndarray, p0: np.ndarray, basis: np.ndarray) -> np.ndarray:
@@ -450,36 +443,31 @@ def _to_table(points: np.ndarray, p0: np.ndarray, basis: np.ndarray) -> np.ndarr
 
 
 def _fit_plane(points: np.ndarray, cfg: AntipodalConfig, rng: np.random.Generator):
-    """The dominant plane of the points (module docstring, step 2): (unit normal toward the camera, a point on
-    it), or None when no plane holds `min_plane_share` of them."""
-    m = len(points)
-    if m < 3:
+    """The dominant plane of the points (module docstring, step 2): (unit normal toward the camera at the origin,
+    a point on it), or None when no plane holds `min_plane_share` of them."""
+    if len(points) < 3:
         return None
-    sub = points if m <= 8000 else points[rng.choice(m, 8000, replace=False)]
-    sub = sub.astype(np.float64)
-    idx = rng.integers(0, len(sub), (cfg.plane_iterations, 3))
-    a, b, c = sub[idx[:, 0]], sub[idx[:, 1]], sub[idx[:, 2]]
+    sample = points if len(points) <= 8000 else points[rng.choice(len(points), 8000, replace=False)]
+    idx = rng.integers(0, len(sample), (cfg.plane_iterations, 3))
+    a, b, c = sample[idx[:, 0]], sample[idx[:, 1]], sample[idx[:, 2]]
     normals = np.cross(b - a, c - a)
     length = np.linalg.norm(normals, axis=1)
     ok = length > 1e-12
     if not ok.any():
         return None
     normals, a = normals[ok] / length[ok, None], a[ok]
-    offsets = np.einsum("hj,hj->h", normals, a)
-    counts = (np.abs(sub @ normals.T - offsets) < cfg.plane_threshold).sum(axis=0)
+    counts = (np.abs(sample @ normals.T - np.einsum("hj,hj->h", normals, a)) < cfg.plane_threshold).sum(axis=0)
     best = int(np.argmax(counts))
-    if counts[best] < cfg.min_plane_share * len(sub):
+    if counts[best] < cfg.min_plane_share * len(sample):
         return None
     normal, point = normals[best], a[best]
     for _ in range(2):  # least squares on the inliers
-        inliers = points[np.abs((points - point) @ normal) < cfg.plane_threshold].astype(np.float64)
+        inliers = points[np.abs((points - point) @ normal) < cfg.plane_threshold]
         if len(inliers) < 3:
             return None
         point = inliers.mean(axis=0)
         normal = np.linalg.svd(inliers - point, full_matrices=False)[2][2]
-    if normal @ point > 0:  # toward the camera at the origin
-        normal = -normal
-    return normal, point
+    return (-normal if normal @ point > 0 else normal), point
 
 
 def _spread(uv: np.ndarray, spacing: float, count: int, rng: np.random.Generator) -> np.ndarray:
@@ -488,8 +476,7 @@ def _spread(uv: np.ndarray, spacing: float, count: int, rng: np.random.Generator
     order = rng.permutation(len(uv))
     cells = np.floor(uv[order] / spacing).astype(np.int64)
     cells -= cells.min(axis=0)
-    key = cells[:, 0] * (int(cells[:, 1].max()) + 1) + cells[:, 1]
-    _, first = np.unique(key, return_index=True)
+    _, first = np.unique(cells[:, 0] * (int(cells[:, 1].max()) + 1) + cells[:, 1], return_index=True)
     pick = order[np.sort(first)]
     return pick[rng.permutation(len(pick))[:count]]
 
@@ -499,23 +486,28 @@ def _spread(uv: np.ndarray, spacing: float, count: int, rng: np.random.Generator
 
 
 def _runs(above: np.ndarray, centre: int) -> tuple[np.ndarray, np.ndarray]:
-    """First and last index (...,) of the run of True around `centre` along the last axis of `above` (...,
-    A); where above[..., centre] is False both are centre with last < first."""
-    left = np.cumprod(above[..., centre::-1], axis=-1).sum(axis=-1)
-    right = np.cumprod(above[..., centre:], axis=-1).sum(axis=-1)
-    return centre - left + 1, centre + right - 1
+    """First and last index (N,) of the run of True around `centre` in each row of `above` (N, A); where
+    above[:, centre] is False, last = first - 2."""
+    return centre - _leading(above[:, centre::-1]) + 1, centre + _leading(above[:, centre:]) - 1
+
+
+def _leading(flags: np.ndarray) -> np.ndarray:
+    """How many True values (N,) each row of `flags` (N, L) starts with."""
+    stops = ~flags
+    return np.where(stops.any(axis=1), np.argmax(stops, axis=1), flags.shape[1])
 
 
 def _masked_max(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    return np.where(mask, values, -np.inf).max(axis=-1)
+    return np.where(mask, values, -np.inf).max(axis=1)
 
 
 @dataclass
 class _Chords:
-    """Cross-sections of N (seed, closing direction) pairs in the table plane (module docstring, step 6): `ok`
-    (N,) bool, contacts at a_l < a_r along the direction from the seed, grasp centre `mid`, `width`, origin
-    height `h_o`, `depth`, the free height under the fingertips `room`, and the height map's inward outline
-    normals at the two contacts `inward_l`, `inward_r` (N, 2) (each points into the chord)."""
+    """Cross-sections of N (seed, closing direction) pairs (module docstring, steps 6-7), positions along the
+    direction from the seed: `ok` (N,) bool; the contacts `a_l` < `a_r`; grasp centre `mid` and `width`; origin
+    height `h_o`; `depth`; `room`, the free height under the fingertips; `inward_l`, `inward_r` (N, 2) the height
+    map's unit outline normals at the contacts, pointing into the chord; `steep_l`, `steep_r` the cosine between
+    the surface normal there and the table plane; `support` (module docstring, step 7)."""
 
     ok: np.ndarray
     a_l: np.ndarray
@@ -530,38 +522,35 @@ class _Chords:
     steep_l: np.ndarray
     steep_r: np.ndarray
     support: np.ndarray
-    top: np.ndarray = None
 
 
-def _chords(scene: _Scene, suv: np.ndarray, d: np.ndarray, cfg: AntipodalConfig) -> _Chords:
-    """The chords through table points suv (N, 2) along unit directions d (N, 2)."""
-    step = scene.cell
-    finger = 0.01  # GraspNet finger width (GripperModel.finger_width)
+def _chords(scene: _Scene, suv: np.ndarray, d: np.ndarray, cfg: AntipodalConfig, gripper: GripperModel) -> _Chords:
+    """The chords through table points suv (N, 2) along unit directions d (N, 2) (module docstring, step 6)."""
+    step, finger, palm = scene.cell, gripper.finger_width, gripper.back
     half = int(np.ceil((cfg.max_width / 2 + finger + 2 * step) / step))
-    a = (np.arange(-half, half + 1) * step).astype(np.float32)  # positions along the closing direction
+    a = (np.arange(-half, half + 1) * step).astype(np.float32)  # sample positions along the closing direction
     centre, last = half, 2 * half
-    b = np.linspace(-DEFAULT_HEIGHT / 2 + step / 2, DEFAULT_HEIGHT / 2 - step / 2, _SLAB_LINES).astype(np.float32)
+    n = len(suv)
     d = d.astype(np.float32)
     e = np.stack([-d[:, 1], d[:, 0]], axis=1)
     along = suv[:, None, :].astype(np.float32) + a[None, :, None] * d[:, None, :]  # (N, A, 2)
-    heights = scene.profile_height.ravel()
-    profile = heights[scene.cells(along)]
-    lines = [heights[scene.cells(along + offset * e[:, None, :])] for offset in b if offset != 0]
+    heights = scene.height.ravel()
+    profile = heights[scene.cells(along)]  # the centre line, through the seed
+    offsets = np.linspace(-DEFAULT_HEIGHT / 2 + step / 2, DEFAULT_HEIGHT / 2 - step / 2, _SLAB_LINES)
+    lines = [heights[scene.cells(along + b * e[:, None, :])] for b in offsets if abs(b) > 1e-9]
     slab = np.maximum.reduce([profile, *lines])  # the highest across the finger height
+    lifted = np.where(slab < cfg.min_object_height, 0.0, slab)  # table-high points are the table
     h_seed = profile[:, centre]
     floor = slab.min(axis=1)
     ok = np.isfinite(h_seed) & (h_seed - np.maximum(floor, 0.0) > cfg.min_object_height)
-    depths = np.sort(np.asarray(cfg.depths, dtype=np.float32))
-
-    lifted = np.where(slab < cfg.min_object_height, 0.0, slab)  # table-high points are the table
 
     def fingers(level):
-        """The run of the slab above `level` around the seed (it must lie between the fingers), the centre and
-        width it gives, the highest point beside it under the fingers and the highest point between the
-        fingers' outer faces (under the palm)."""
+        """The slab's run above `level` around the seed (it goes between the fingers): the centre and width it
+        gives, the highest point beside it under the fingers, the highest between their outer faces (under the
+        palm), and whether it fits the gripper."""
         first, stop = _runs(lifted > level[:, None], centre)
-        s_l = a[np.clip(first, 0, last)]  # (a cell holding any object point counts: the run's end samples
-        s_r = a[np.clip(stop, 0, last)]  # lie about half a cell beyond the outline on average)
+        s_l, s_r = a[np.clip(first, 0, last)], a[np.clip(stop, 0, last)]  # (a cell holding any object point is
+        # the object's: the run's end samples lie about half a cell past the outline, on average)
         mid = (s_l + s_r) / 2
         width = np.maximum(s_r - s_l + 2 * cfg.width_margin, cfg.min_width)
         rel = np.abs(a[None, :] - mid[:, None])
@@ -571,115 +560,98 @@ def _chords(scene: _Scene, suv: np.ndarray, d: np.ndarray, cfg: AntipodalConfig)
         fits = (first > 0) & (stop < last) & (stop >= first) & (s_r - s_l + 2 * cfg.width_margin <= cfg.max_width)
         return mid, width, under, top, fits
 
-    # The run at the seed's mid height, or as low as the palm lets it be below the seed, finds the object's top
-    # and what lies beside it; the origin goes to mid height between them, as low as the palm allows.
-    _, _, under, top, fits = fingers(np.maximum(floor + 0.5 * (h_seed - floor),
-                                                h_seed - _PALM_BACK + cfg.palm_clearance))
-    base = np.maximum(under, 0.0)
-    lower = top - _PALM_BACK + cfg.palm_clearance
-    upper = np.minimum(h_seed, top) - cfg.finger_clearance
-    ok &= fits & (lower <= upper)
+    # The run at the seed's mid height, or no lower than the palm lets the origin go below the seed: the top and
+    # what lies beside; the origin at their mid height, as high as the palm needs, below the seed.
+    _, _, under, top, fits = fingers(np.maximum(floor + 0.5 * (h_seed - floor), h_seed - palm + cfg.palm_clearance))
+    ok &= fits & np.isfinite(under) & np.isfinite(top)  # (not next to a blocked cell)
+    base, top = np.where(ok, np.maximum(under, 0.0), 0.0), np.where(ok, top, 0.0)
+    lower, upper = top - palm + cfg.palm_clearance, np.minimum(h_seed, top) - cfg.finger_clearance
+    ok &= lower <= upper
     h_o = np.where(ok, np.clip(base + 0.5 * (top - base), lower, upper), 0.0).astype(np.float32)
-    # The shallowest depth whose fingers clear: everything higher than the fingertips (less the clearance) lies
-    # between the fingers (a round object's bulge below the contacts included), nothing that high beside them.
-    mid = width = np.zeros(len(suv), dtype=np.float32)
-    depth = np.zeros(len(suv), dtype=np.float32)
-    room = np.zeros(len(suv), dtype=np.float32)
-    found = np.zeros(len(suv), dtype=bool)
-    for dd in depths:
+    overlap = top - h_o  # of the fingers with the object above the origin
+    # The depth: of those whose fingers clear, the one nearest the wanted overlap.
+    mid, width, depth, room = (np.zeros(n, dtype=np.float32) for _ in range(4))
+    miss = np.full(n, np.inf, dtype=np.float32)
+    for dd in np.sort(np.asarray(cfg.depths, dtype=np.float32)):
         level = h_o - dd - cfg.finger_clearance
-        m, w, under, top, fits = fingers(level)
-        new = ok & ~found & fits & (level > 0) & (under <= level) & (top <= h_o + _PALM_BACK - cfg.palm_clearance)
-        mid, width, depth = np.where(new, m, mid), np.where(new, w, width), np.where(new, dd, depth)
-        room = np.where(new, h_o - dd - np.maximum(under, 0.0), room)
-        found |= new
-    ok &= found
-    # The contacts: the centre line's run at the origin height.
+        m, w, beside, high, fits = fingers(level)
+        clear = ok & fits & (level > 0) & (beside <= level) & (high <= h_o + palm - cfg.palm_clearance)
+        better = clear & (np.abs(overlap + dd - cfg.grip_overlap) < miss - 1e-6)
+        miss = np.where(better, np.abs(overlap + dd - cfg.grip_overlap), miss)
+        mid, width, depth = np.where(better, m, mid), np.where(better, w, width), np.where(better, dd, depth)
+        room = np.where(better, level + cfg.finger_clearance - np.maximum(beside, 0.0), room)
+    ok &= np.isfinite(miss)
+    # The contacts: the ends of the centre line's run at the origin height. Nothing else between the fingers: the
+    # fingers' run may pass them by a round object's bulge only.
     first, stop = _runs(profile >= h_o[:, None], centre)
-    a_l, a_r = a[np.clip(first, 0, last)], a[np.clip(stop, 0, last)]
-    # Nothing else between the fingers: the fingers' run may pass the contacts by a round object's bulge only.
-    inner_l, inner_r = mid - width / 2 + cfg.width_margin, mid + width / 2 - cfg.width_margin
-    ok &= (stop > first) & (a_l - inner_l <= _BULGE) & (inner_r - a_r <= _BULGE)
-    # The surface's slope along the closing direction at each contact: how far the centre line's runs at
-    # `_SLOPE_RISE` below and above the origin height reach beyond each other (a wall: within a sample).
+    first, stop = np.clip(first, 0, last), np.clip(stop, 0, last)
+    a_l, a_r = a[first], a[stop]
+    ok &= (stop > first) & (a_l - (mid - width / 2 + cfg.width_margin) <= _BULGE)
+    ok &= (mid + width / 2 - cfg.width_margin) - a_r <= _BULGE
+    # The surface's slope along the closing direction at each contact: how far the centre line's runs
+    # `_SLOPE_RISE` below and above the origin height reach past each other (a wall: within a sample).
     rise_lo = np.maximum(h_o - _SLOPE_RISE, 0.0)
     rise_hi = np.minimum(h_o + _SLOPE_RISE, h_seed - 0.001)
     low_first, low_stop = _runs(profile >= rise_lo[:, None], centre)
     high_first, high_stop = _runs(profile >= rise_hi[:, None], centre)
     rise = np.maximum(rise_hi - rise_lo, 1e-4)
-    inward, steepness = [], []
-    for contact, sign, run in ((a_l, 1.0, (high_first - low_first) * step),
-                               (a_r, -1.0, (low_stop - high_stop) * step)):
+    inward, steep = [], []
+    for contact, sign, run in ((a_l, 1.0, (high_first - low_first) * step), (a_r, -1.0, (low_stop - high_stop) * step)):
         at = suv + contact[:, None] * d
-        g = np.zeros((len(suv), 2), dtype=np.float32)
-        for offset in (-step, 0.0, step):
-            flat = scene.cells(at + offset * e)
+        g = np.zeros((n, 2), dtype=np.float32)
+        for b in (-step, 0.0, step):  # along the outline
+            flat = scene.cells(at + b * e)
             g += np.stack([scene.grad_u.ravel()[flat], scene.grad_v.ravel()[flat]], axis=1)
         inward.append(sign * g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12))
         slope = rise / np.maximum(run, step / 2)
-        steepness.append(slope / np.sqrt(1.0 + slope * slope))  # cos(normal, horizontal) of the surface h(a)
-    # Pad support: the share of the lines across the finger height on which the object reaches both contacts
-    # (a contact at a corner or at the end of a ridge is held by part of the pad only).
-    rows = np.arange(len(suv))
-    support = np.ones(len(suv), dtype=np.float32)
-    for index in (np.clip(first, 0, last), np.clip(stop, 0, last)):
+        steep.append(slope / np.sqrt(1.0 + slope * slope))
+    # Pad support: the share of the slab's lines on which the object reaches both contacts.
+    rows = np.arange(n)
+    support = np.ones(n, dtype=np.float32)
+    for index in (first, stop):
         reached = sum((line[rows, index] >= h_o - _SLOPE_RISE).astype(np.float32) for line in lines)
         support = np.minimum(support, (1.0 + reached) / (1 + len(lines)))
-    return _Chords(ok, a_l, a_r, mid, width, h_o, depth, room, inward[0], inward[1], steepness[0], steepness[1],
-                   support, top)
+    return _Chords(ok, a_l, a_r, mid, width, h_o, depth, room, inward[0], inward[1], steep[0], steep[1], support)
 
 
-def _candidates(scene: _Scene, seeds: np.ndarray, cfg: AntipodalConfig) -> GraspSet:
+def _candidates(scene: _Scene, seeds: np.ndarray, cfg: AntipodalConfig, gripper: GripperModel) -> GraspSet:
     """Scored grasp candidates through the seed voxels (module docstring, steps 6-9), in C."""
     phi = np.pi * np.arange(cfg.n_angles) / cfg.n_angles
-    dirs = np.stack([np.cos(phi), np.sin(phi)], axis=1)
-    s_i = np.repeat(np.arange(len(seeds)), len(dirs))
-    d = np.tile(dirs, (len(seeds), 1))
+    s_i = np.repeat(np.arange(len(seeds)), cfg.n_angles)
+    d = np.tile(np.stack([np.cos(phi), np.sin(phi)], axis=1), (len(seeds), 1))
     suv = scene.uvh[seeds, :2].astype(np.float64)
-    chords = _chords(scene, suv[s_i], d, cfg)
-    # Align the jaw with the outline normals of the first chords and cut again along that direction.
+    cos_cone = np.cos(cfg.max_contact_angle)
+    chords = _chords(scene, suv[s_i], d, cfg, gripper)
+    # Align the jaw with the contacts' outline normals and cut again along that direction.
     keep = np.flatnonzero(chords.ok)
     s_i, d = s_i[keep], d[keep]
-    turned = chords.inward_l[keep] + chords.inward_r[keep]
+    turned = (chords.inward_l[keep] + chords.inward_r[keep]).astype(np.float64)
     length = np.linalg.norm(turned, axis=1)
-    aligned = (length > 1.0) & (_rows_dot(turned, d) > np.cos(cfg.max_contact_angle) * length)
+    aligned = (length > 1.0) & (_rows_dot(turned, d) > cos_cone * length)
     d = np.where(aligned[:, None], turned / np.maximum(length, 1e-12)[:, None], d)
-    chords = _chords(scene, suv[s_i], d, cfg)
-    keep = np.flatnonzero(chords.ok)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    chords = _chords(scene, suv[s_i], d, cfg, gripper)
+    c = {f.name: getattr(chords, f.name).astype(np.float64) for f in dataclasses.fields(_Chords)}
+    quality = np.minimum(_rows_dot(c["inward_l"], d) * c["steep_l"], _rows_dot(c["inward_r"], d) * c["steep_r"])
+    keep = np.flatnonzero(chords.ok & (quality >= cos_cone) & (chords.support >= _MIN_SUPPORT))
     if len(keep) == 0:
         return GraspSet.empty("C")
-    s_i, d = s_i[keep], d[keep]
-    c = {name: getattr(chords, name)[keep].astype(np.float64) for name in
-         ("a_l", "a_r", "mid", "width", "h_o", "depth", "room", "inward_l", "inward_r", "steep_l", "steep_r",
-          "support")}
-    origin_uv = suv[s_i] + c["mid"][:, None] * d
-
-    # Antipodality: the outline normal of the height map, or the observed surface's PCA normal where the camera
-    # sees that side (module docstring, step 7).
-    d = d.astype(np.float64) / np.linalg.norm(d, axis=1, keepdims=True).astype(np.float64)
-    y = d @ scene.basis[:2]  # (N, 3) closing axes in C
-    y /= np.linalg.norm(y, axis=1, keepdims=True)
-    quality = np.ones(len(s_i))
-    for pos, inward, steep_hm in (("a_l", "inward_l", "steep_l"), ("a_r", "inward_r", "steep_r")):
-        outline = _rows_dot(c[inward], d) * c[steep_hm]
-        at = suv[s_i] + c[pos][:, None] * d
-        contact = scene.p0 + at @ scene.basis[:2] + c["h_o"][:, None] * scene.n
-        normal, seen = scene.contact_normals(contact, cfg)
-        steep = np.abs(normal @ scene.n) < _STEEP  # a side face, not the top face's edge
-        if _DEBUG is not None:
-            _DEBUG.setdefault("seen", []).append((seen & steep).astype(float))
-            fz = suv[s_i] + (c[pos] + np.sign(c[pos] - c["mid"]) * 0.008)[:, None] * d
-            _DEBUG.setdefault("unk", []).append((~scene.observed.ravel()[scene.cells(fz)]).astype(float))
-        quality = np.minimum(quality, np.where(seen & steep, np.abs(_rows_dot(normal, y)), outline))
-    keep = np.flatnonzero(quality >= np.cos(cfg.max_contact_angle))
-    if _DEBUG is not None:
-        _DEBUG["top"] = chords.top[chords.ok]
-    if len(keep) == 0:
-        return GraspSet.empty("C")
-    s_i, y, origin_uv, quality = s_i[keep], y[keep], origin_uv[keep], quality[keep]
+    s_i, d, quality = s_i[keep], d[keep], quality[keep]
     c = {name: value[keep] for name, value in c.items()}
+    origin_uv = suv[s_i] + c["mid"][:, None] * d
+    # Neighbouring seeds often cut the same chord: the best of each (centre to 2 mm, direction to 3 deg).
+    key = np.column_stack([np.floor(origin_uv / _SAME_CENTRE), np.floor(c["h_o"] / _SAME_CENTRE),
+                           np.floor(np.mod(np.arctan2(d[:, 1], d[:, 0]), np.pi) / _SAME_ANGLE)]).astype(np.int64)
+    order = np.lexsort((-quality * c["support"], *key.T[::-1]))
+    first = np.r_[True, np.any(key[order][1:] != key[order][:-1], axis=1)]
+    keep = np.sort(order[first])
+    s_i, d, quality, origin_uv = s_i[keep], d[keep], quality[keep], origin_uv[keep]
+    c = {name: value[keep] for name, value in c.items()}
+
     t = scene.p0 + origin_uv @ scene.basis[:2] + c["h_o"][:, None] * scene.n
-    x0 = np.tile(-scene.n, (len(t), 1))
+    y = d @ scene.basis[:2]  # closing axes in C, parallel to the table
+    y /= np.linalg.norm(y, axis=1, keepdims=True)
+    x0 = np.tile(-scene.n, (len(t), 1))  # top-down
     z0 = np.cross(x0, y)
     ray = t / np.linalg.norm(t, axis=1, keepdims=True)
     depths = np.sort(np.asarray(cfg.depths, dtype=np.float64))
@@ -687,24 +659,13 @@ def _candidates(scene: _Scene, seeds: np.ndarray, cfg: AntipodalConfig) -> Grasp
     for beta in cfg.tilts:
         x = np.cos(beta) * x0 - np.sin(beta) * z0
         z = np.sin(beta) * x0 + np.cos(beta) * z0
-        # A tilted finger reaches lower by its half height's sine: the deepest depth that still clears.
+        # A tilted finger's lowest corner sits lower by its half height's sine: the deepest depth that clears.
         reach = (c["depth"] + c["room"] - cfg.finger_clearance - DEFAULT_HEIGHT / 2 * abs(np.sin(beta))) / np.cos(beta)
-        fit = np.minimum(c["depth"], depths[np.maximum(np.searchsorted(depths, reach + 1e-9) - 1, 0)])
-        facing = (_rows_dot(x, ray) >= np.cos(cfg.max_approach_angle) - 1e-9) & (reach >= depths[0] - 1e-9)
-        score = quality * c["support"] * (0.8 + 0.2 * fit / depths[-1]) * ((1 - cfg.approach_weight)
-                                                             + cfg.approach_weight * np.cos(beta))
-        oid = None
-        if _DEBUG is not None:
-            feats = dict(quality=quality, sup=c["support"], beta=np.full(len(t), beta), fit=fit, **{k: v for k, v in c.items() if v.ndim == 1},
-                         seen_l=_DEBUG["seen"][0][keep], seen_r=_DEBUG["seen"][1][keep],
-                         unk_l=_DEBUG["unk"][0][keep], unk_r=_DEBUG["unk"][1][keep], top=_DEBUG["top"][keep])
-            base_i = len(_DEBUG["rows"])
-            for i in np.flatnonzero(facing):
-                _DEBUG["rows"].append({k: float(v[i]) for k, v in feats.items()})
-            oid = np.arange(base_i, base_i + int(facing.sum()))
-        sets.append(GraspSet(np.stack([x, y, z], axis=2)[facing], t[facing], c["width"][facing], fit[facing],
-                             np.full(int(facing.sum()), DEFAULT_HEIGHT), score[facing], object_id=oid,
-                             region_id=seeds[s_i[facing]]))
+        depth = np.minimum(c["depth"], depths[np.maximum(np.searchsorted(depths, reach + 1e-9) - 1, 0)])
+        use = np.flatnonzero((_rows_dot(x, ray) >= np.cos(cfg.max_approach_angle) - 1e-9) & (reach >= depths[0] - 1e-9))
+        score = quality**2 * c["support"] * ((1 - cfg.approach_weight) + cfg.approach_weight * np.cos(beta))
+        sets.append(GraspSet(np.stack([x, y, z], axis=2)[use], t[use], c["width"][use], depth[use],
+                             np.full(len(use), DEFAULT_HEIGHT), score[use], region_id=seeds[s_i[use]]))
     return GraspSet.concatenate(sets, "C")
 
 
@@ -815,25 +776,6 @@ def _voxelize(points: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray, 
     voxel_of = np.empty(len(points), dtype=np.int64)
     voxel_of[order] = np.repeat(np.arange(len(start)), counts)
     return centroids, voxel_of, counts
-
-
-def _pca_normals(points: np.ndarray, tree: cKDTree, query: np.ndarray, radius: float, knn: int):
-    """Unit normals (Q, 3) at `query` (smallest principal axis of the neighbours within `radius`, at most `knn`),
-    oriented toward the camera at the origin, and a (Q,) bool: at least 3 neighbours."""
-    knn = min(knn, len(points))
-    dist, idx = tree.query(query, k=knn, distance_upper_bound=radius, workers=-1)
-    dist, idx = dist.reshape(len(query), knn), idx.reshape(len(query), knn)
-    found = np.isfinite(dist)
-    count = found.sum(axis=1)
-    neighbours = points[np.where(found, idx, 0)]
-    weight = found[:, :, None].astype(np.float64)
-    mean = (neighbours * weight).sum(axis=1) / np.maximum(count, 1)[:, None]
-    centred = (neighbours - mean[:, None]) * weight
-    cov = np.matmul(centred.transpose(0, 2, 1), centred)
-    _, vectors = np.linalg.eigh(cov)
-    normals = vectors[:, :, 0]
-    normals *= np.where(np.einsum("ij,ij->i", normals, query) > 0, -1.0, 1.0)[:, None]
-    return normals, count >= 3
 
 
 def _rows_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
