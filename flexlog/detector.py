@@ -139,6 +139,11 @@ class FlexLoG:
             grasps = grasps.take(np.argsort(-grasps.score, kind="stable")[:cfg.max_candidates])
         if cfg.collision_filter and len(grasps):
             sub = (pixels[:, 0] % cfg.collision_stride == 0) & (pixels[:, 1] % cfg.collision_stride == 0)
+            # Only points that some gripper can reach: the box around the grasp centres grown by the gripper's
+            # extent (an exact superset, and most of the cloud is table far from the grasps).
+            reach = _gripper_reach(self.gripper, grasps)
+            lo, hi = grasps.t.min(axis=0) - reach, grasps.t.max(axis=0) + reach
+            sub &= np.all((points_C >= lo) & (points_C <= hi), axis=1)
             check = check_grasps(points_C[sub], grasps, self.gripper, min_between=1)
             grasps = grasps.take(np.nonzero(~check.collides)[0])
             if len(grasps) == 0 and not self.last.reason:
@@ -155,6 +160,15 @@ class FlexLoG:
         if X_WC is not None:
             grasps = grasps.transformed(np.asarray(X_WC, dtype=np.float64), "W")
         return grasps
+
+
+def _gripper_reach(gripper: GripperModel, grasps: GraspSet) -> float:
+    """An upper bound of the distance from a grasp centre to any point of its gripper boxes (m)."""
+    back = gripper.back + gripper.palm_depth + gripper.tail_length
+    front = float(grasps.depth.max())
+    half_width = min(float(grasps.width.max()), gripper.max_width) / 2 + gripper.finger_width
+    half_height = float(grasps.height.max()) / 2
+    return float(np.sqrt(max(back, front) ** 2 + half_width**2 + half_height**2)) + 1e-3
 
 
 def _splice_heatmap(output, pixels: np.ndarray, intrinsics: Intrinsics, cell_px: int) -> np.ndarray:
