@@ -1,4 +1,2 @@
-"""From grasps to motion: UR5e IK, collision checking, OMPL planning, TOPPRA timing, pick-and-place control.
-
-Not built yet; see the project's issues.
-"""
+"""From grasps to motion: UR5e IK (`ik`), collision checking from the observed cloud (`collision`), OMPL planning
+(`ompl_planner`), TOPPRA timing (`timing`) and the pick-and-place controller block (`pick`)."""
