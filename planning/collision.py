@@ -45,11 +45,11 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
+from pydrake.common import Parallelism
 from pydrake.geometry import Box
 from pydrake.math import RigidTransform
 from pydrake.multibody.plant import CoulombFriction, MultibodyPlant
 from pydrake.multibody.tree import ModelInstanceIndex
-from pydrake.common import Parallelism
 from pydrake.planning import CollisionCheckerParams, RobotDiagramBuilder, SceneGraphCollisionChecker
 
 from flexlog.geometry import Intrinsics, depth_to_points, transform_points
