@@ -1,0 +1,335 @@
+"""Sharded, resumable generation of FlexLoG's regional training data.
+
+Each scene (index s) gets its own seed derived from (config.seed, s): its objects (the `seen` split), clutter mode,
+settled poses, camera poses and depth noise all follow from it, so any shard can be regenerated alone. Shard i
+covers scenes [i * shard_size, (i + 1) * shard_size) and is written atomically as ``shard_00000.npz`` holding
+
+    points_L: (R, N, 3) float16, region frame L, metres
+    theta_bin, theta_residual, width_log, anchor_soft, offset, offset_mask: the LoGTargets arrays (R leading)
+    scene: (R,) int64 scene index; view: (R,) int64 view index within the scene
+
+plus one json line in ``manifest.jsonl`` (shard, scenes, regions, seconds, failed). Finished shards (their file
+exists and loads) are skipped, so a crash loses only the shard in progress.
+"""
+
+import dataclasses
+import json
+import math
+import multiprocessing
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+
+from flexlog.data.annotate import AnnotationConfig
+from flexlog.loss import LoGTargets
+from flexlog.regions import RegionConfig
+from station.scenario import CameraMount
+
+TARGET_FIELDS = LoGTargets._fields
+CLUTTER_MIX = ("alternate", "random", "cluttered", "arranged")
+
+
+@dataclass
+class CameraCap:
+    """Where the sampled cameras sit: on a spherical cap around `center` (world, metres).
+
+    distance: [min, max] from the centre; elevation_deg: [min, max] above the table plane; azimuth_deg: half-width
+    of the allowed azimuth interval around the +x axis (keeps the camera off the robot at -x); jitter: the look-at
+    point is the centre plus a uniform offset in [-jitter, jitter] per axis (z: half of it)."""
+
+    center: list[float] = field(default_factory=lambda: [0.5, 0.0, 0.0])
+    distance: list[float] = field(default_factory=lambda: [0.6, 0.9])
+    elevation_deg: list[float] = field(default_factory=lambda: [35.0, 75.0])
+    azimuth_deg: float = 100.0
+    jitter: float = 0.03
+
+    def __post_init__(self):
+        _check(len(self.center) == 3, "camera.center must have 3 entries")
+        _check(len(self.distance) == 2 and 0.2 <= self.distance[0] <= self.distance[1] <= 3.0,
+               f"camera.distance must be [min, max] within [0.2, 3.0] m, got {self.distance}")
+        _check(len(self.elevation_deg) == 2 and 5.0 <= self.elevation_deg[0] <= self.elevation_deg[1] <= 89.0,
+               f"camera.elevation_deg must be [min, max] within [5, 89], got {self.elevation_deg}")
+        _check(0.0 <= self.azimuth_deg <= 180.0, f"camera.azimuth_deg must be in [0, 180], got {self.azimuth_deg}")
+        _check(0.0 <= self.jitter <= 0.2, f"camera.jitter must be in [0, 0.2] m, got {self.jitter}")
+
+
+_ANNOTATION_DEFAULTS = AnnotationConfig()
+
+
+@dataclass
+class AnnotationSpec:
+    """The YAML form of `AnnotationConfig` (whose tuple fields the typed loader cannot read): same fields and
+    defaults, lists instead of tuples; `to_config()` gives the AnnotationConfig."""
+
+    n_points: int = _ANNOTATION_DEFAULTS.n_points
+    n_views: int = _ANNOTATION_DEFAULTS.n_views
+    n_angles: int = _ANNOTATION_DEFAULTS.n_angles
+    depths: list[float] = field(default_factory=lambda: list(_ANNOTATION_DEFAULTS.depths))
+    max_width: float = _ANNOTATION_DEFAULTS.max_width
+    width_margin: float = _ANNOTATION_DEFAULTS.width_margin
+    mus: list[float] = field(default_factory=lambda: list(_ANNOTATION_DEFAULTS.mus))
+    max_approach_deg: float = _ANNOTATION_DEFAULTS.max_approach_deg
+    collision_spacing: float = _ANNOTATION_DEFAULTS.collision_spacing
+    clearance: float = _ANNOTATION_DEFAULTS.clearance
+    tail_length: float = _ANNOTATION_DEFAULTS.tail_length
+    min_between: int = _ANNOTATION_DEFAULTS.min_between
+
+    def __post_init__(self):
+        self.to_config()  # validates
+
+    def to_config(self) -> AnnotationConfig:
+        return AnnotationConfig(**dataclasses.asdict(self))
+
+
+@dataclass
+class DatagenConfig:
+    """Everything that decides the generated data (written to ``<out>/config.yaml``).
+
+    seed: base seed (scene seeds derive from it); scenes: total scenes; shard_size: scenes per shard;
+    views_per_scene: camera poses per scene; objects: objects per scene (library split `split`);
+    clutter_mix: 'alternate' (even scenes cluttered, odd arranged), 'random' (seeded draw), or a single mode;
+    regions_per_view: k of `make_samples`; region_radius: metres; settle_time: clutter settling (s);
+    cache_dir: annotation cache ('' = the default)."""
+
+    seed: int = 0
+    scenes: int = 100
+    shard_size: int = 10
+    views_per_scene: int = 4
+    objects: int = 8
+    split: str = "seen"
+    clutter_mix: str = "alternate"
+    settle_time: float = 1.5
+    regions_per_view: int = 128
+    region_radius: float = 0.06
+    camera: CameraCap = field(default_factory=CameraCap)
+    annotation: AnnotationSpec = field(default_factory=AnnotationSpec)
+    cache_dir: str = ""
+
+    def __post_init__(self):
+        _check(self.scenes >= 1, f"scenes must be >= 1, got {self.scenes}")
+        _check(self.shard_size >= 1, f"shard_size must be >= 1, got {self.shard_size}")
+        _check(self.views_per_scene >= 1, f"views_per_scene must be >= 1, got {self.views_per_scene}")
+        _check(1 <= self.objects <= 30, f"objects must be in [1, 30], got {self.objects}")
+        _check(self.split == "seen", f"split must be 'seen' (training data), got {self.split!r}")
+        _check(self.clutter_mix in CLUTTER_MIX, f"clutter_mix must be one of {CLUTTER_MIX}, got {self.clutter_mix!r}")
+        _check(1 <= self.regions_per_view <= 4096, f"regions_per_view must be in [1, 4096], got "
+               f"{self.regions_per_view}")
+        _check(0.01 <= self.region_radius <= 0.3, f"region_radius must be in [0.01, 0.3] m, got {self.region_radius}")
+
+    @property
+    def n_shards(self) -> int:
+        return math.ceil(self.scenes / self.shard_size)
+
+    def shard_scenes(self, shard: int) -> range:
+        return range(shard * self.shard_size, min((shard + 1) * self.shard_size, self.scenes))
+
+
+def _check(condition: bool, message: str) -> None:
+    if not condition:
+        raise ValueError(message)
+
+
+def load_config(file: str | None = None, text: str | None = None, **overrides) -> DatagenConfig:
+    """DatagenConfig from defaults, then `file`, then `text` (YAML), then the non-None `overrides`."""
+    config = DatagenConfig()
+    if file:
+        config = yaml_load_typed(schema=DatagenConfig, filename=file, defaults=config)
+    if text:
+        config = yaml_load_typed(schema=DatagenConfig, data=text, defaults=config)
+    changes = {k: v for k, v in overrides.items() if v is not None}
+    return validated(dataclasses.replace(config, **changes))
+
+
+def validated(config: DatagenConfig) -> DatagenConfig:
+    """Runs the __post_init__ checks again (the typed YAML loader sets fields after construction)."""
+    config.camera.__post_init__()
+    config.annotation.__post_init__()
+    config.__post_init__()
+    return config
+
+
+def scene_seed(seed: int, scene: int) -> int:
+    """A 31-bit seed of scene `scene` under base `seed` (independent of shards and workers)."""
+    return int(np.random.default_rng([seed, scene, 7177]).integers(0, 2**31 - 1))
+
+
+def clutter_mode(config: DatagenConfig, scene: int) -> str:
+    if config.clutter_mix == "alternate":
+        return ("cluttered", "arranged")[scene % 2]
+    if config.clutter_mix == "random":
+        return ("cluttered", "arranged")[int(np.random.default_rng([config.seed, scene, 31]).integers(2))]
+    return config.clutter_mix
+
+
+def sample_camera_mounts(cap: CameraCap, n: int, seed: int) -> list[CameraMount]:
+    """`n` camera mounts on the cap (uniform in azimuth, elevation and distance), each looking at the cap's centre
+    plus jitter."""
+    rng = np.random.default_rng([seed, 9001])
+    centre = np.asarray(cap.center, dtype=float)
+    mounts = []
+    for _ in range(n):
+        azimuth = math.radians(rng.uniform(-cap.azimuth_deg, cap.azimuth_deg))
+        elevation = math.radians(rng.uniform(*cap.elevation_deg))
+        distance = rng.uniform(*cap.distance)
+        direction = np.array([math.cos(elevation) * math.cos(azimuth), math.cos(elevation) * math.sin(azimuth),
+                              math.sin(elevation)])
+        target = centre + rng.uniform(-cap.jitter, cap.jitter, 3) * np.array([1.0, 1.0, 0.5])
+        mounts.append(CameraMount(position=(centre + distance * direction).tolist(), target=target.tolist()))
+    return mounts
+
+
+def scenario_for(config: DatagenConfig, scene: int):
+    """The station Scenario of scene `scene`: its seed, objects and clutter mode."""
+    from station.scenario import Scenario
+
+    base = Scenario()
+    return dataclasses.replace(
+        base, seed=scene_seed(config.seed, scene),
+        objects=dataclasses.replace(base.objects, split=config.split, count=config.objects, names=[]),
+        clutter=dataclasses.replace(base.clutter, mode=clutter_mode(config, scene), settle_time=config.settle_time))
+
+
+def generate_scene(config: DatagenConfig, scene: int) -> tuple[np.ndarray, LoGTargets, np.ndarray]:
+    """Regions of all views of one scene: (points_L (R, N, 3) float32, LoGTargets numpy, view (R,) int64)."""
+    from flexlog.anchors import initial_anchors
+    from flexlog.data.labels import object_grasps_for, scene_labels
+    from flexlog.data.regional import make_samples
+    from station.render import render_scene
+    from station.scene import scene_for
+
+    scenario = scenario_for(config, scene)
+    seed = scenario.seed
+    settled = scene_for(scenario)
+    views = render_scene(scenario, settled, mounts=sample_camera_mounts(config.camera, config.views_per_scene, seed))
+    anchors = initial_anchors(7)
+    region_config = RegionConfig(radius=config.region_radius)
+    points, targets, view_ids = [], [], []
+    for v, view in enumerate(views):
+        grasps = object_grasps_for(view, config.annotation.to_config(), cache_dir=config.cache_dir or None)
+        labels = scene_labels(view, grasps)
+        p, t = make_samples(view, labels, anchors, anchors, region_config, k=config.regions_per_view,
+                            seed=seed * 1000 + v)
+        points.append(p)
+        targets.append(t)
+        view_ids.append(np.full(len(p), v, dtype=np.int64))
+    return (np.concatenate(points), LoGTargets(*(np.concatenate(a) for a in zip(*targets, strict=True))),
+            np.concatenate(view_ids))
+
+
+def shard_path(out: Path, shard: int) -> Path:
+    return Path(out) / f"shard_{shard:05d}.npz"
+
+
+def shard_done(path: Path) -> bool:
+    """True when the shard file exists and loads with all its arrays."""
+    try:
+        with np.load(path) as data:
+            return all(k in data.files for k in ("points_L", "scene", "view", *TARGET_FIELDS))
+    except (OSError, ValueError, EOFError, KeyError):
+        return False
+
+
+def generate_shard(config: DatagenConfig, out: Path, shard: int, progress=None) -> dict:
+    """Generates shard `shard` into `out` (atomically) and returns its manifest record. A failing scene is
+    recorded under 'failed' (scene, reason) and skipped."""
+    start = time.perf_counter()
+    points, targets, scenes, views, failed = [], [], [], [], []
+    for s in config.shard_scenes(shard):
+        try:
+            p, t, v = generate_scene(config, s)
+        except Exception as e:  # a bad scene must not stop the run
+            failed.append({"scene": s, "reason": f"{type(e).__name__}: {e}"})
+        else:
+            points.append(p.astype(np.float16))
+            targets.append(t)
+            scenes.append(np.full(len(p), s, dtype=np.int64))
+            views.append(v)
+        if progress is not None:
+            progress()
+    if points:
+        arrays = {"points_L": np.concatenate(points), "scene": np.concatenate(scenes), "view": np.concatenate(views)}
+        arrays.update({name: np.concatenate(a) for name, a in zip(TARGET_FIELDS, zip(*targets, strict=True),
+                                                                  strict=True)})
+    else:
+        arrays = {"points_L": np.zeros((0, RegionConfig().n_points, 3), np.float16), "scene": np.zeros(0, np.int64),
+                  "view": np.zeros(0, np.int64)}
+        arrays.update({name: np.zeros(0) for name in TARGET_FIELDS})
+    path = shard_path(out, shard)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
+    try:
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)  # an interrupted write leaves nothing behind
+    scene_range = config.shard_scenes(shard)
+    return {"shard": shard, "scenes": [scene_range.start, scene_range.stop], "regions": int(len(arrays["points_L"])),
+            "seconds": round(time.perf_counter() - start, 3), "failed": failed}
+
+
+def _worker(args) -> dict:
+    config_text, out, shard = args
+    config = yaml_load_typed(schema=DatagenConfig, data=config_text, defaults=DatagenConfig())
+    return generate_shard(config, Path(out), shard)
+
+
+def _prepare_out(config: DatagenConfig, out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    text = yaml_dump_typed(config)
+    file = out / "config.yaml"
+    if file.exists():
+        old = file.read_text()
+        if old != text:
+            import yaml
+
+            a, b = yaml.safe_load(old) or {}, yaml.safe_load(text) or {}
+            keys = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+            raise ValueError(f"{file} was written by a different config (differing keys: {keys or 'formatting'}); "
+                             "use another --out or the same config to resume")
+    else:
+        tmp = file.with_name(".config.yaml.tmp")
+        tmp.write_text(text)
+        os.replace(tmp, file)
+
+
+def run(config: DatagenConfig, out: str | os.PathLike, workers: int = 1, show_progress: bool = True) -> list[dict]:
+    """Generates the missing shards of `config` into `out`; returns the manifest records written this run."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    _prepare_out(config, out)
+    todo = [i for i in range(config.n_shards) if not shard_done(shard_path(out, i))]
+    skipped = config.n_shards - len(todo)
+    n_scenes = sum(len(config.shard_scenes(i)) for i in todo)
+    bar = tqdm(total=n_scenes, unit="scene", disable=not show_progress)
+    records = []
+    start = time.perf_counter()
+
+    def finished(record):
+        records.append(record)
+        with open(out / "manifest.jsonl", "a") as f:
+            f.write(json.dumps(record) + "\n")
+
+    try:
+        if workers <= 1:
+            for i in todo:
+                finished(generate_shard(config, out, i, progress=lambda: bar.update(1)))
+        else:
+            text = yaml_dump_typed(config)
+            ctx = multiprocessing.get_context("spawn")
+            with ctx.Pool(workers) as pool:
+                for record in pool.imap_unordered(_worker, [(text, str(out), i) for i in todo]):
+                    finished(record)
+                    bar.update(record["scenes"][1] - record["scenes"][0])
+    finally:
+        bar.close()
+    seconds = time.perf_counter() - start
+    regions = sum(r["regions"] for r in records)
+    n_failed = sum(len(r["failed"]) for r in records)
+    rate = regions / seconds * 3600 if seconds > 0 else 0.0
+    print(f"{len(records)} shards written, {skipped} skipped, {regions} regions, {n_failed} failed scenes, "
+          f"{seconds:.1f} s, {rate:.0f} regions/hour")
+    return records
