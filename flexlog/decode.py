@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from flexlog.grasp import GraspSet, rotation_from_angles
-from flexlog.model import LoGConfig, LoGOutput
+from flexlog.model import LoGConfig, LoGOutput, decode_theta
 
 GRASP_DEPTH = 0.02  # m: the pads reach 2 cm past the grasp point (GraspNet's common depth)
 
@@ -26,11 +26,6 @@ class DecodeConfig:
     depth: float = GRASP_DEPTH
     max_width: float = 0.085  # the 2F-85's stroke
     min_width: float = 0.005
-
-
-def theta_of_bin(bin_index: np.ndarray, residual: np.ndarray, bins: int = 6) -> np.ndarray:
-    step = np.pi / bins
-    return step * (bin_index + residual + 0.5) - np.pi / 2
 
 
 def decode(output: LoGOutput, centres_C: np.ndarray, R_CL: np.ndarray, region_ids: np.ndarray,
@@ -50,11 +45,10 @@ def decode(output: LoGOutput, centres_C: np.ndarray, R_CL: np.ndarray, region_id
         bins = output.theta_bin.long()
         rows = torch.arange(k)
         bin_prob = theta_prob[rows, bins].numpy()
-        residual = output.theta_residual[rows, bins].numpy()
+        theta = decode_theta(bins, output.theta_residual[rows, bins], model_config.theta_bins).double().numpy()
         width = model_config.width_ref * np.exp(output.width_log[rows, bins].numpy().astype(np.float64))
         anchor_prob = torch.sigmoid(output.anchor_logits).numpy()
         offsets = output.offset.numpy() * model_config.max_offset
-    theta = theta_of_bin(bins.numpy(), residual, model_config.theta_bins)
     n_gamma = len(anchors_gamma)
     gamma_of_anchor = np.asarray(anchors_gamma)[np.arange(anchor_prob.shape[1]) % n_gamma]
     beta_of_anchor = np.asarray(anchors_beta)[np.arange(anchor_prob.shape[1]) // n_gamma]

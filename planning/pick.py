@@ -24,14 +24,13 @@ from flexlog.geometry import Intrinsics
 from flexlog.grasp import GraspSet
 from flexlog.gripper import check_grasps
 from planning.collision import CollisionConfig, PlanningScene, obstacle_boxes, points_from_depth
-from planning.ik import solve_grasp, solve_tool_pose
+from planning.ik import X_G_FLIP, solve_grasp, solve_tool_pose
 from planning.ompl_planner import PlannerConfig, plan
 from planning.timing import TimingConfig, hold, retime
 from station import gripper_model, ur5e
+from station.kinematics import R_WT_DOWN
 from station.scenario import UR5E_HOME, Scenario
 from station.station import X_WBIN
-
-R_WT_DOWN = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])  # tool pointing down
 
 
 @dataclass
@@ -83,15 +82,12 @@ def _offset_along(X: np.ndarray, d_world: np.ndarray) -> np.ndarray:
     return out
 
 
-_FLIP = np.diag([1.0, -1.0, -1.0, 1.0])  # the jaw-swapped twin of a grasp pose (the same physical grasp)
-
-
 def first_valid_configuration(X_WG: np.ndarray, depth: float, q_ref: np.ndarray, is_valid,
                               ) -> tuple[np.ndarray, np.ndarray] | None:
     """The arm configuration closest to q_ref, among all IK solutions of the grasp pose and of its jaw-swapped
     twin, that `is_valid` accepts; with the flip (identity or the twin's 4x4) it used. None when there is none."""
     candidates = []
-    for flip in (np.eye(4), _FLIP):
+    for flip in (np.eye(4), X_G_FLIP):
         ik = solve_grasp(X_WG @ flip, depth, q_ref, try_flipped=False)
         candidates += [(float(np.linalg.norm(q - q_ref)), k, q, flip) for k, q in enumerate(ik.solutions)]
     for _, _, q, flip in sorted(candidates, key=lambda c: (c[0], c[1])):
@@ -380,7 +376,7 @@ class PickAndPlaceController(LeafSystem):
 
     def _bin_configuration(self, q_ref: np.ndarray):
         X_WT = np.eye(4)
-        X_WT[:3, :3] = R_WT_DOWN
+        X_WT[:3, :3] = R_WT_DOWN.matrix()
         X_WT[:3, 3] = X_WBIN.translation() + np.array([0.0, 0.0, self._config.drop_height])
         result = solve_tool_pose(X_WT, q_ref)
         return result.q if result.ok else None

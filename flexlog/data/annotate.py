@@ -34,7 +34,7 @@ import json
 import os
 import time
 import zlib
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -65,10 +65,11 @@ class AnnotationConfig:
     n_points: int = 100
     n_views: int = 30
     n_angles: int = 12
-    depths: tuple[float, ...] = (0.01, 0.02, 0.03, 0.04)
+    # Lists, not tuples, so that `yaml_load_typed` can read this config (the cache key is the same JSON either way).
+    depths: list[float] = field(default_factory=lambda: [0.01, 0.02, 0.03, 0.04])
     max_width: float = 0.085
     width_margin: float = 0.01
-    mus: tuple[float, ...] = MUS
+    mus: list[float] = field(default_factory=lambda: list(MUS))
     max_approach_deg: float = 60.0
     collision_spacing: float = 0.002
     clearance: float = 0.0015
@@ -79,8 +80,8 @@ class AnnotationConfig:
         for name in ("n_points", "n_views", "n_angles"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"AnnotationConfig.{name} must be >= 1, got {getattr(self, name)}")
-        self.depths = tuple(float(d) for d in self.depths)
-        self.mus = tuple(sorted(float(m) for m in self.mus))
+        self.depths = [float(d) for d in self.depths]
+        self.mus = sorted(float(m) for m in self.mus)
         if not self.depths or min(self.depths) <= 0:
             raise ValueError(f"AnnotationConfig.depths must be non-empty and > 0 m, got {self.depths}")
         if not self.mus or min(self.mus) <= 0:

@@ -57,34 +57,6 @@ class CameraCap:
         _check(0.0 <= self.jitter <= 0.2, f"camera.jitter must be in [0, 0.2] m, got {self.jitter}")
 
 
-_ANNOTATION_DEFAULTS = AnnotationConfig()
-
-
-@dataclass
-class AnnotationSpec:
-    """The YAML form of `AnnotationConfig` (whose tuple fields the typed loader cannot read): same fields and
-    defaults, lists instead of tuples; `to_config()` gives the AnnotationConfig."""
-
-    n_points: int = _ANNOTATION_DEFAULTS.n_points
-    n_views: int = _ANNOTATION_DEFAULTS.n_views
-    n_angles: int = _ANNOTATION_DEFAULTS.n_angles
-    depths: list[float] = field(default_factory=lambda: list(_ANNOTATION_DEFAULTS.depths))
-    max_width: float = _ANNOTATION_DEFAULTS.max_width
-    width_margin: float = _ANNOTATION_DEFAULTS.width_margin
-    mus: list[float] = field(default_factory=lambda: list(_ANNOTATION_DEFAULTS.mus))
-    max_approach_deg: float = _ANNOTATION_DEFAULTS.max_approach_deg
-    collision_spacing: float = _ANNOTATION_DEFAULTS.collision_spacing
-    clearance: float = _ANNOTATION_DEFAULTS.clearance
-    tail_length: float = _ANNOTATION_DEFAULTS.tail_length
-    min_between: int = _ANNOTATION_DEFAULTS.min_between
-
-    def __post_init__(self):
-        self.to_config()  # validates
-
-    def to_config(self) -> AnnotationConfig:
-        return AnnotationConfig(**dataclasses.asdict(self))
-
-
 @dataclass
 class DatagenConfig:
     """Everything that decides the generated data (written to ``<out>/config.yaml``).
@@ -106,7 +78,7 @@ class DatagenConfig:
     regions_per_view: int = 128
     region_radius: float = 0.06
     camera: CameraCap = field(default_factory=CameraCap)
-    annotation: AnnotationSpec = field(default_factory=AnnotationSpec)
+    annotation: AnnotationConfig = field(default_factory=AnnotationConfig)
     cache_dir: str = ""
 
     def __post_init__(self):
@@ -209,7 +181,7 @@ def generate_scene(config: DatagenConfig, scene: int) -> tuple[np.ndarray, LoGTa
     region_config = RegionConfig(radius=config.region_radius)
     points, targets, view_ids = [], [], []
     for v, view in enumerate(views):
-        grasps = object_grasps_for(view, config.annotation.to_config(), cache_dir=config.cache_dir or None)
+        grasps = object_grasps_for(view, config.annotation, cache_dir=config.cache_dir or None)
         labels = scene_labels(view, grasps)
         p, t = make_samples(view, labels, anchors, anchors, region_config, k=config.regions_per_view,
                             seed=seed * 1000 + v)
