@@ -157,3 +157,47 @@ class AnchorShifter:
 
     def _clear(self) -> None:
         self._gamma, self._beta, self._pending = [], [], 0
+
+
+def rotations_from_angles_torch(theta: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) R0(theta) @ Rz(gamma) @ Ry(beta) (flexlog.grasp.rotation_from_angles) for broadcastable tensors."""
+    theta, gamma, beta = torch.broadcast_tensors(theta, gamma, beta)
+    ct, st, cg, sg, cb, sb = theta.cos(), theta.sin(), gamma.cos(), gamma.sin(), beta.cos(), beta.sin()
+    zero, one = torch.zeros_like(ct), torch.ones_like(ct)
+    R0 = torch.stack([torch.stack([zero, -ct, -st], -1), torch.stack([zero, st, -ct], -1),
+                      torch.stack([one, zero, zero], -1)], -2)
+    Rz = torch.stack([torch.stack([cg, -sg, zero], -1), torch.stack([sg, cg, zero], -1),
+                      torch.stack([zero, zero, one], -1)], -2)
+    Ry = torch.stack([torch.stack([cb, zero, sb], -1), torch.stack([zero, one, zero], -1),
+                      torch.stack([-sb, zero, cb], -1)], -2)
+    return R0 @ Rz @ Ry
+
+
+def anchor_targets(label_R: torch.Tensor, label_offset: torch.Tensor, label_count: torch.Tensor,
+                   theta: torch.Tensor, anchors_gamma: torch.Tensor, anchors_beta: torch.Tensor):
+    """Soft anchor labels, offsets and positive masks of K regions for the current anchors, from their label sets
+    (`flexlog.data.regional.RegionLabelSets`): the torch twin of `soft_anchor_labels` plus the nearest-label offsets.
+
+    label_R (K, M, 3, 3), label_offset (K, M, 3), label_count (K,) (labels m >= count are ignored), theta (K,).
+    Returns anchor_soft (K, A), offset (K, A, 3), offset_mask (K, A) (soft >= POSITIVE_THRESHOLD); regions with
+    count 0 get 0, 0, False. Uses |<q_A, q_G>| = sqrt((1 + tr(A^T G)) / 4), the same similarity as the quaternion
+    form."""
+    ag, ab = anchors_gamma.reshape(-1), anchors_beta.reshape(-1)
+    gamma = ag.repeat(len(ab))  # flat index gamma_idx + n_gamma * beta_idx
+    beta = ab.repeat_interleave(len(ag))
+    dtype = label_R.dtype
+    R_a = rotations_from_angles_torch(theta.to(dtype)[:, None], gamma.to(dtype)[None], beta.to(dtype)[None])
+    products = R_a[:, :, None] * label_R[:, None]  # (K, A, M, 3, 3): entries of A^T G summed per column
+    columns = products.sum(dim=-2)  # (K, A, M, 3): per column j, <A[:, j], G[:, j]>
+    trace = columns.sum(-1)
+    trace_sym = columns[..., 0] - columns[..., 1] - columns[..., 2]  # (A @ diag(1, -1, -1))^T G
+    similarity = torch.sqrt(((1.0 + torch.maximum(trace, trace_sym)) / 4.0).clamp(0.0, 1.0))
+    present = torch.arange(label_R.shape[1], device=label_R.device)[None] < label_count.reshape(-1, 1)
+    similarity = similarity.masked_fill(~present[:, None, :], -1.0)
+    soft, nearest = similarity.max(dim=-1)  # (K, A)
+    soft = soft.clamp(min=0.0)
+    offset = torch.gather(label_offset, 1, nearest[..., None].expand(-1, -1, 3))
+    has = (label_count > 0)[:, None]
+    soft = torch.where(has, soft, torch.zeros_like(soft))
+    offset = torch.where(has[..., None], offset, torch.zeros_like(offset))
+    return soft, offset, soft >= POSITIVE_THRESHOLD

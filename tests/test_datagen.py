@@ -80,6 +80,13 @@ def test_generate_resume_regenerate(tmp_path, monkeypatch):
         wl = a["width_log"]
         assert wl.shape[0] == r and np.all(np.isfinite(wl) | np.isnan(wl))
         assert manifest(out)[i]["regions"] == r
+        assert a["label_R"].shape == (r, 49, 3, 3) and a["label_offset"].shape == (r, 49, 3)
+        assert np.array_equal(a["label_count"] > 0, a["theta_bin"] >= 0) and a["shift_angles"].shape == (r, 16, 2)
+        v = len(a["heatmap_x"])
+        assert v == 1 and a["heatmap_x"].shape[1] == 2 and a["heatmap_target"].shape == a["heatmap_valid"].shape
+        assert a["heatmap_target"].shape[0] == v and a["heatmap_valid"].any()
+        assert (a["heatmap_target"].max() > 0.5) == bool((a["theta_bin"] >= 0).any())  # labels in view: a peak
+        assert np.all(a["view_scene"] == i) and manifest(out)[i]["views"] == v
 
     def no_render(*args, **kwargs):
         raise AssertionError("a finished shard was generated again")

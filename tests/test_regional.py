@@ -141,3 +141,56 @@ def test_samples_feed_the_loss():
     loss, terms = LoGLoss()(output, targets)
     assert torch.isfinite(loss) and all(np.isfinite(v) for v in terms.values())
     loss.backward()
+
+
+def _mixed_labels(n=40, seed=0):
+    """Labels scattered around the two centres, random rotations in front of the camera, random widths/scores."""
+    rng = np.random.default_rng(seed)
+    centres = label_centres()
+    c = centres[rng.integers(0, len(centres), n)] + rng.uniform(-0.012, 0.012, (n, 3))
+    theta, gamma, beta = rng.uniform(-1.5, 1.5, n), rng.uniform(-1.0, 1.0, n), rng.uniform(-1.2, 1.2, n)
+    R = local_frames(c) @ rotation_from_angles(theta, gamma, beta)
+    return GraspSet(R, c, rng.uniform(0.02, 0.08, n), np.full(n, 0.02), score=rng.uniform(0.1, 1.0, n))
+
+
+def test_label_sets_rederive_the_targets():
+    import torch
+
+    from flexlog.anchors import anchor_targets
+
+    view = SimpleNamespace(depth=flat_depth(), K=INTR.K)
+    config = RegionConfig(n_points=256, max_candidates=256)
+    points, tg, sets = make_samples(view, _mixed_labels(), AG, AB, config, k=24, seed=1, with_label_sets=True)
+    valid = tg.theta_bin >= 0
+    assert valid.sum() >= 2 and (sets.count[valid] >= 1).all() and (sets.count[~valid] == 0).all()
+    assert (sets.count <= 49).all() and np.isfinite(sets.shift_angles[valid, 0]).all()
+    assert np.isnan(sets.shift_angles[~valid]).all()
+    soft, offset, mask = anchor_targets(*(torch.from_numpy(np.asarray(a)) for a in
+                                          (sets.R_LG, sets.offset, sets.count, sets.theta)),
+                                        torch.from_numpy(AG), torch.from_numpy(AB))
+    np.testing.assert_allclose(soft.numpy(), tg.anchor_soft, atol=1e-5)
+    np.testing.assert_allclose(offset.numpy(), tg.offset, atol=1e-6)
+    agree = mask.numpy() == tg.offset_mask
+    assert agree.mean() > 0.999  # only soft labels within 1e-5 of the 0.99 threshold may disagree
+    # Moved anchors give different, still valid targets.
+    soft2, _, _ = anchor_targets(*(torch.from_numpy(np.asarray(a)) for a in
+                                   (sets.R_LG, sets.offset, sets.count, sets.theta)),
+                                 torch.from_numpy(AG * 0.8), torch.from_numpy(AB * 0.9))
+    assert not np.allclose(soft2.numpy()[valid], tg.anchor_soft[valid]) and (soft2 <= 1).all()
+
+
+def test_heatmap_sample_geometry():
+    from flexlog.data.regional import heatmap_sample
+    from flexlog.heatmap_net import HeatmapConfig, HeatmapGrid
+
+    depth = flat_depth()
+    depth[:, :100] = 0.0  # a strip without depth
+    view = SimpleNamespace(depth=depth, K=INTR.K)
+    x, target, valid = heatmap_sample(view, labels_on_anchor(label_centres(), 0.3, 2, 5))
+    grid = HeatmapGrid.for_image(INTR.shape, HeatmapConfig())
+    assert x.shape == (2, *grid.padded_shape) and target.shape == valid.shape == grid.output_shape
+    peaks = np.round(grid.to_output(PIXELS)).astype(int)
+    for u, v in peaks:
+        assert target[v, u] > 0.8
+    assert target.max() <= 1.0 and (target > 0.1).sum() < 40
+    assert not valid[:, :5].any() and valid[5:40, 20:70].all()

@@ -6,9 +6,14 @@ covers scenes [i * shard_size, (i + 1) * shard_size) and is written atomically a
 
     points_L: (R, N, 3) float16, region frame L, metres
     theta_bin, theta_residual, width_log, anchor_soft, offset, offset_mask: the LoGTargets arrays (R leading)
+    label_R, label_offset, label_count, label_theta, shift_angles: the regions' RegionLabelSets (float16 where
+        float), from which training re-derives the anchor targets when the anchor shifter moves the anchors
     scene: (R,) int64 scene index; view: (R,) int64 view index within the scene
+    heatmap_x: (V, C, rows, cols) float16 heatmap-network input of each view's noisy depth (default HeatmapConfig)
+    heatmap_target: (V, r, c) float16 and heatmap_valid: (V, r, c) bool, its target (regional.heatmap_sample)
+    view_scene, view_index: (V,) int64, the scene and view of each heatmap sample
 
-plus one json line in ``manifest.jsonl`` (shard, scenes, regions, seconds, failed). Finished shards (their file
+plus one json line in ``manifest.jsonl`` (shard, scenes, regions, views, seconds, failed). Finished shards (their file
 exists and loads) are skipped, so a crash loses only the shard in progress.
 """
 
@@ -165,11 +170,18 @@ def scenario_for(config: DatagenConfig, scene: int):
         clutter=dataclasses.replace(base.clutter, mode=clutter_mode(config, scene), settle_time=config.settle_time))
 
 
-def generate_scene(config: DatagenConfig, scene: int) -> tuple[np.ndarray, LoGTargets, np.ndarray]:
-    """Regions of all views of one scene: (points_L (R, N, 3) float32, LoGTargets numpy, view (R,) int64)."""
+REGION_FIELDS = ("points_L", *TARGET_FIELDS, "label_R", "label_offset", "label_count", "label_theta",
+                 "shift_angles", "scene", "view")
+VIEW_FIELDS = ("heatmap_x", "heatmap_target", "heatmap_valid", "view_scene", "view_index")
+_FLOAT16 = ("points_L", "label_R", "label_offset", "shift_angles", "heatmap_x", "heatmap_target")
+
+
+def generate_scene(config: DatagenConfig, scene: int) -> dict[str, np.ndarray]:
+    """All views of one scene as the shard arrays (module docstring): region arrays (R leading) and view arrays
+    (V leading)."""
     from flexlog.anchors import initial_anchors
     from flexlog.data.labels import object_grasps_for, scene_labels
-    from flexlog.data.regional import make_samples
+    from flexlog.data.regional import heatmap_sample, make_samples
     from station.render import render_scene
     from station.scene import scene_for
 
@@ -179,17 +191,33 @@ def generate_scene(config: DatagenConfig, scene: int) -> tuple[np.ndarray, LoGTa
     views = render_scene(scenario, settled, mounts=sample_camera_mounts(config.camera, config.views_per_scene, seed))
     anchors = initial_anchors(7)
     region_config = RegionConfig(radius=config.region_radius)
-    points, targets, view_ids = [], [], []
+    parts = {k: [] for k in (*REGION_FIELDS, *VIEW_FIELDS)}
     for v, view in enumerate(views):
         grasps = object_grasps_for(view, config.annotation, cache_dir=config.cache_dir or None)
         labels = scene_labels(view, grasps)
-        p, t = make_samples(view, labels, anchors, anchors, region_config, k=config.regions_per_view,
-                            seed=seed * 1000 + v)
-        points.append(p)
-        targets.append(t)
-        view_ids.append(np.full(len(p), v, dtype=np.int64))
-    return (np.concatenate(points), LoGTargets(*(np.concatenate(a) for a in zip(*targets, strict=True))),
-            np.concatenate(view_ids))
+        p, t, sets = make_samples(view, labels, anchors, anchors, region_config, k=config.regions_per_view,
+                                  seed=seed * 1000 + v, with_label_sets=True)
+        for name, a in zip(TARGET_FIELDS, t, strict=True):
+            parts[name].append(a)
+        parts["points_L"].append(p)
+        parts["label_R"].append(sets.R_LG)
+        parts["label_offset"].append(sets.offset)
+        parts["label_count"].append(sets.count)
+        parts["label_theta"].append(sets.theta)
+        parts["shift_angles"].append(sets.shift_angles)
+        parts["scene"].append(np.full(len(p), scene, dtype=np.int64))
+        parts["view"].append(np.full(len(p), v, dtype=np.int64))
+        x, target, valid = heatmap_sample(view, labels)
+        parts["heatmap_x"].append(x[None])
+        parts["heatmap_target"].append(target[None])
+        parts["heatmap_valid"].append(valid[None])
+        parts["view_scene"].append(np.array([scene], np.int64))
+        parts["view_index"].append(np.array([v], np.int64))
+    return {k: _as_stored(k, np.concatenate(a)) for k, a in parts.items()}
+
+
+def _as_stored(name: str, a: np.ndarray) -> np.ndarray:
+    return a.astype(np.float16) if name in _FLOAT16 else a
 
 
 def shard_path(out: Path, shard: int) -> Path:
@@ -200,7 +228,7 @@ def shard_done(path: Path) -> bool:
     """True when the shard file exists and loads with all its arrays."""
     try:
         with np.load(path) as data:
-            return all(k in data.files for k in ("points_L", "scene", "view", *TARGET_FIELDS))
+            return all(k in data.files for k in (*REGION_FIELDS, *VIEW_FIELDS))
     except (OSError, ValueError, EOFError, KeyError):
         return False
 
@@ -209,27 +237,15 @@ def generate_shard(config: DatagenConfig, out: Path, shard: int, progress=None) 
     """Generates shard `shard` into `out` (atomically) and returns its manifest record. A failing scene is
     recorded under 'failed' (scene, reason) and skipped."""
     start = time.perf_counter()
-    points, targets, scenes, views, failed = [], [], [], [], []
+    scenes, failed = [], []
     for s in config.shard_scenes(shard):
         try:
-            p, t, v = generate_scene(config, s)
+            scenes.append(generate_scene(config, s))
         except Exception as e:  # a bad scene must not stop the run
             failed.append({"scene": s, "reason": f"{type(e).__name__}: {e}"})
-        else:
-            points.append(p.astype(np.float16))
-            targets.append(t)
-            scenes.append(np.full(len(p), s, dtype=np.int64))
-            views.append(v)
         if progress is not None:
             progress()
-    if points:
-        arrays = {"points_L": np.concatenate(points), "scene": np.concatenate(scenes), "view": np.concatenate(views)}
-        arrays.update({name: np.concatenate(a) for name, a in zip(TARGET_FIELDS, zip(*targets, strict=True),
-                                                                  strict=True)})
-    else:
-        arrays = {"points_L": np.zeros((0, RegionConfig().n_points, 3), np.float16), "scene": np.zeros(0, np.int64),
-                  "view": np.zeros(0, np.int64)}
-        arrays.update({name: np.zeros(0) for name in TARGET_FIELDS})
+    arrays = {k: np.concatenate([sc[k] for sc in scenes]) for k in scenes[0]} if scenes else _empty_shard()
     path = shard_path(out, shard)
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
     try:
@@ -239,7 +255,12 @@ def generate_shard(config: DatagenConfig, out: Path, shard: int, progress=None) 
         tmp.unlink(missing_ok=True)  # an interrupted write leaves nothing behind
     scene_range = config.shard_scenes(shard)
     return {"shard": shard, "scenes": [scene_range.start, scene_range.stop], "regions": int(len(arrays["points_L"])),
-            "seconds": round(time.perf_counter() - start, 3), "failed": failed}
+            "views": int(len(arrays["heatmap_x"])), "seconds": round(time.perf_counter() - start, 3),
+            "failed": failed}
+
+
+def _empty_shard() -> dict[str, np.ndarray]:
+    return {k: np.zeros(0, np.float16 if k in _FLOAT16 else np.float32) for k in (*REGION_FIELDS, *VIEW_FIELDS)}
 
 
 def _worker(args) -> dict:

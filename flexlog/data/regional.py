@@ -23,7 +23,9 @@ From one rendered view and its camera-frame labels (`flexlog.data.labels.scene_l
 """
 
 import math
+from typing import NamedTuple
 
+import cv2
 import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
@@ -32,7 +34,7 @@ from flexlog.anchors import POSITIVE_THRESHOLD, anchor_rotations, soft_anchor_la
 from flexlog.geometry import Intrinsics, backproject, check_depth, depth_to_points, project, valid_depth_mask
 from flexlog.grasp import FLIP, GraspSet, angles_from_rotation
 from flexlog.guidance import Centres
-from flexlog.heatmap_net import gaussian_heatmap
+from flexlog.heatmap_net import HeatmapConfig, gaussian_heatmap, heatmap_input
 from flexlog.loss import LoGTargets
 from flexlog.model import encode_theta
 from flexlog.regions import RegionConfig, Regions, make_regions
@@ -100,8 +102,29 @@ def grid_centres(heatmap: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics,
                    reason=reason)
 
 
+class RegionLabelSets(NamedTuple):
+    """The labels behind each region's anchor targets, so training can re-derive the targets when the anchors move
+    (`flexlog.anchors.anchor_targets`). A = number of anchors, S = `SHIFT_SAMPLES`.
+
+    R_LG: (K, A, 3, 3) rotations (frame L) of the chosen-bin labels that are the nearest (symmetric quaternion
+    similarity) to at least one anchor, unique, padded with identities; offset: (K, A, 3) their normalised offsets;
+    count: (K,) how many are set (0 for a region without labels); theta: (K,) the best label's in-plane angle (where
+    the anchors are placed); shift_angles: (K, S, 2) (gamma, beta) of up to S chosen-bin labels drawn at random
+    (seeded) without replacement, NaN padded: an unbiased sample of the label distribution for the anchor shifter.
+    """
+
+    R_LG: np.ndarray
+    offset: np.ndarray
+    count: np.ndarray
+    theta: np.ndarray
+    shift_angles: np.ndarray
+
+
+SHIFT_SAMPLES = 16  # labels per region kept for the anchor shifter
+
+
 def region_targets(regions: Regions, labels: GraspSet, anchors_gamma, anchors_beta,
-                   radius: float = LABEL_RADIUS) -> LoGTargets:
+                   radius: float = LABEL_RADIUS, with_label_sets: bool = False, seed: int = 0):
     """LoGTargets (numpy arrays) of K regions from camera-frame labels.
 
     Per region (centre c, frame L): the labels with |t - c| <= radius, in L: R_LG = R_CL^T R_CG, offset
@@ -119,6 +142,7 @@ def region_targets(regions: Regions, labels: GraspSet, anchors_gamma, anchors_be
     - a region without a label: theta_bin -1, residual 0, width_log NaN, anchor_soft 0, offset 0, mask False.
     Shapes: theta_bin (K,) int64, theta_residual (K,) float32, width_log (K, 6) float32, anchor_soft (K, A) float32,
     offset (K, A, 3) float32, offset_mask (K, A) bool.
+    with_label_sets: return (LoGTargets, RegionLabelSets) instead (seed: the shifter's label sample).
     """
     ag = np.asarray(anchors_gamma, dtype=np.float64).reshape(-1)
     ab = np.asarray(anchors_beta, dtype=np.float64).reshape(-1)
@@ -129,6 +153,10 @@ def region_targets(regions: Regions, labels: GraspSet, anchors_gamma, anchors_be
     soft = np.zeros((K, A), np.float32)
     offset = np.zeros((K, A, 3), np.float32)
     mask = np.zeros((K, A), bool)
+    sets = RegionLabelSets(np.tile(np.eye(3, dtype=np.float32), (K, A, 1, 1)), np.zeros((K, A, 3), np.float32),
+                           np.zeros(K, np.int64), np.zeros(K, np.float32),
+                           np.full((K, SHIFT_SAMPLES, 2), np.nan, np.float32))
+    rng = np.random.default_rng([seed, 4242])
     t = np.asarray(labels.t, dtype=np.float64).reshape(-1, 3)
     if len(t) and K:
         centres = np.asarray(regions.centres_C, dtype=np.float64)
@@ -153,14 +181,26 @@ def region_targets(regions: Regions, labels: GraspSet, anchors_gamma, anchors_be
             q_gt = Rotation.from_matrix(R_LG[chosen]).as_quat()
             sim = np.maximum(np.abs(Rotation.from_matrix(R_a).as_quat() @ q_gt.T),
                              np.abs(Rotation.from_matrix(R_a @ FLIP).as_quat() @ q_gt.T))  # (A, M')
-            offset[r] = off[chosen[sim.argmax(axis=1)]]
+            nearest = sim.argmax(axis=1)
+            offset[r] = off[chosen[nearest]]
             mask[r] = soft[r] >= POSITIVE_THRESHOLD
-    return LoGTargets(theta_bin, residual, width_log, soft, offset, mask)
+            if with_label_sets:
+                kept = np.unique(nearest)
+                n = len(kept)
+                sets.R_LG[r, :n] = R_LG[chosen[kept]]
+                sets.offset[r, :n] = off[chosen[kept]]
+                sets.count[r], sets.theta[r] = n, theta[best]
+                sample = rng.choice(len(chosen), min(len(chosen), SHIFT_SAMPLES), replace=False)
+                _, g, b_ = angles_from_rotation(R_LG[chosen[sample]])
+                sets.shift_angles[r, :len(sample)] = np.column_stack([g, b_])
+    targets = LoGTargets(theta_bin, residual, width_log, soft, offset, mask)
+    return (targets, sets) if with_label_sets else targets
 
 
 def make_samples(view, labels: GraspSet, anchors_gamma, anchors_beta, region_config: RegionConfig | None = None,
-                 k: int = 128, seed: int = 0, invalid_share: float = 0.1):
-    """Training regions of one rendered view: (points_L (K', N, 3) float32, LoGTargets of numpy arrays).
+                 k: int = 128, seed: int = 0, invalid_share: float = 0.1, with_label_sets: bool = False):
+    """Training regions of one rendered view: (points_L (K', N, 3) float32, LoGTargets of numpy arrays), plus
+    their RegionLabelSets as a third value when with_label_sets.
 
     The heatmap comes from the labels (ground truth), the centres from `grid_centres` on the view's noisy depth
     (what the detector sees), the regions from `make_regions` on the noisy cloud; regions with keep=False (too few
@@ -171,6 +211,26 @@ def make_samples(view, labels: GraspSet, anchors_gamma, anchors_beta, region_con
     centres = grid_centres(heatmap, depth, intrinsics, k=k, invalid_share=invalid_share, seed=seed)
     points_C, _ = depth_to_points(depth, intrinsics)
     regions = make_regions(points_C, centres, region_config)
-    targets = region_targets(regions, labels, anchors_gamma, anchors_beta)
+    out = region_targets(regions, labels, anchors_gamma, anchors_beta, with_label_sets=True, seed=seed)
     keep = np.flatnonzero(regions.keep)
-    return regions.points_L[keep], LoGTargets(*(np.ascontiguousarray(a[keep]) for a in targets))
+    targets, sets = (type(o)(*(np.ascontiguousarray(a[keep]) for a in o)) for o in out)
+    return (regions.points_L[keep], targets, sets) if with_label_sets else (regions.points_L[keep], targets)
+
+
+def heatmap_sample(view, labels: GraspSet, config: HeatmapConfig | None = None):
+    """Training pair of the heatmap network from one view: (x (C, rows, cols) float32 network input of the noisy
+    depth, target (r, c) float32, valid (r, c) bool) at the network's output resolution. The target is the
+    `label_heatmap` resized to the network input (bilinear) and max-pooled over each output cell, so an isolated
+    label still peaks at about 1; valid: output cells mostly covered by valid depth."""
+    config = config if config is not None else HeatmapConfig()
+    depth = np.asarray(view.depth, dtype=np.float32)
+    intrinsics = Intrinsics.from_matrix(view.K, depth.shape[1], depth.shape[0])
+    x, grid = heatmap_input(depth, intrinsics, config)
+    full = label_heatmap(labels, intrinsics)
+    h, w = grid.resized_shape
+    padded = np.zeros(grid.padded_shape, np.float32)
+    padded[:h, :w] = cv2.resize(full, (w, h), interpolation=cv2.INTER_LINEAR)
+    s = grid.stride
+    rows, cols = grid.output_shape
+    target = padded.reshape(rows, s, cols, s).max(axis=(1, 3))
+    return x.numpy(), target, grid.output_mask(valid_depth_mask(depth))
