@@ -1,0 +1,149 @@
+"""Training (flexlog.train) on a small synthetic data folder made by the real sample code (no rendering)."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from flexlog import train
+from flexlog.anchors import initial_anchors
+from flexlog.checkpoint import load_log
+from flexlog.data.regional import heatmap_sample, make_samples
+from flexlog.geometry import Intrinsics, backproject
+from flexlog.grasp import GraspSet, rotation_from_angles
+from flexlog.heatmap_net import load_heatmap
+from flexlog.loss import LoGLoss
+from flexlog.regions import RegionConfig, local_frames
+
+INTR = Intrinsics(848, 480, 430, 430, 423.5, 239.5)
+TINY = ("{val_every: 3, checkpoint_every: 3, log: {epochs: 2, batch_size: 16, shift_epochs: 1, "
+        "shift_update_every: 200, warmup_steps: 2, model: {n_points: 128, width: 8, stage_points: [32, 8, 2], "
+        "k: 8, head_hidden: 32}}, heatmap: {epochs: 2, batch_size: 2}}")
+
+
+def _scene(seed: int):
+    """A flat table at 0.5 m with a few boxes, and labels on the boxes."""
+    rng = np.random.default_rng(seed)
+    depth = np.full(INTR.shape, 0.6, np.float32)
+    pixels = rng.integers([100, 80], [740, 400], (3, 2))
+    for u, v in pixels:
+        depth[v - 25:v + 25, u - 25:u + 25] = 0.55
+    c = backproject(pixels[:, 0], pixels[:, 1], np.full(3, 0.55), INTR)
+    n = 60
+    centres = c[rng.integers(0, 3, n)] + rng.uniform(-0.01, 0.01, (n, 3))
+    theta, gamma, beta = rng.uniform(-1.5, 1.5, n), rng.uniform(-0.8, 0.8, n), rng.uniform(-0.8, 0.8, n)
+    R = local_frames(centres) @ rotation_from_angles(theta, gamma, beta)
+    labels = GraspSet(R, centres, rng.uniform(0.02, 0.08, n), np.full(n, 0.02), score=rng.uniform(0.1, 1, n))
+    return SimpleNamespace(depth=depth, K=INTR.K), labels
+
+
+def make_data(folder, scenes=6):
+    folder.mkdir(parents=True)
+    anchors = initial_anchors(7)
+    for s in range(scenes):
+        view, labels = _scene(s)
+        p, t, sets = make_samples(view, labels, anchors, anchors, RegionConfig(n_points=128, max_candidates=128),
+                                  k=24, seed=s, with_label_sets=True)
+        x, target, valid = heatmap_sample(view, labels)
+        arrays = {"points_L": p.astype(np.float16), "scene": np.full(len(p), s), "view": np.zeros(len(p), int),
+                  **t._asdict(), "label_R": sets.R_LG.astype(np.float16),
+                  "label_offset": sets.offset.astype(np.float16), "label_count": sets.count,
+                  "label_theta": sets.theta, "shift_angles": sets.shift_angles.astype(np.float16),
+                  "heatmap_x": x[None].astype(np.float16), "heatmap_target": target[None].astype(np.float16),
+                  "heatmap_valid": valid[None], "view_scene": np.array([s]), "view_index": np.array([0])}
+        np.savez(folder / f"shard_{s:05d}.npz", **arrays)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return make_data(tmp_path_factory.mktemp("train") / "data")
+
+
+def _state(path):
+    model, extra = load_log(path)
+    return model.state_dict(), extra
+
+
+def test_train_both_and_outputs(data, tmp_path):
+    config = train.load_config(text=TINY)
+    paths = train.run(config, data, tmp_path / "run", show_progress=False)
+    model, extra = load_log(paths["log"])
+    assert extra["data"]["regions"] > 0 and extra["val_regions"] > 0 and extra["train_regions"] > 0
+    assert extra["anchor_updates"] >= 1
+    moved = np.degrees(model.anchors_gamma.numpy())
+    assert not np.allclose(moved, np.degrees(initial_anchors(7)))  # the shifter moved the saved anchors
+    assert np.all(np.diff(np.sort(moved)) > 0)
+    heat, hextra = load_heatmap(paths["heatmap"])
+    assert hextra["val_views"] == 2 and hextra["train_views"] == 4  # scenes 0 and 3 validate
+    for name in ("loss_log.png", "loss_heatmap.png", "history_log.json", "config.yaml"):
+        assert (tmp_path / "run" / name).stat().st_size > 100, name
+    assert extra["final_val"]["split"] == "val" and np.isfinite(extra["final_val"]["loss"]["total"])
+
+
+def test_validation_split_by_scene(data):
+    d = train.TrainingData(data)
+    tr, va = d.split(3)
+    assert set(d.arrays["scene"][va]) == {0, 3} and not set(d.arrays["scene"][tr]) & {0, 3}
+    tv, vv = d.split(3, view_level=True)
+    assert set(d.arrays["view_scene"][vv]) == {0, 3} and len(tv) == 4
+
+
+def test_loss_decreases_on_the_training_set(data, tmp_path):
+    config = train.load_config(text=TINY + "")
+    config.log.epochs, config.log.shift_epochs, config.log.lr = 8, 0, 3e-3
+    d = train.TrainingData(data)
+    path = train.train_log(config, d, tmp_path, show_progress=False)
+    model, _ = load_log(path)
+    tr, _ = d.split(3)
+    before = train.LocalGraspModel(model.config)
+    loss = LoGLoss()
+    after_loss = train.evaluate_log(model, d, tr, loss)["loss"]["total"]
+    before_loss = train.evaluate_log(before, d, tr, loss)["loss"]["total"]
+    assert after_loss < 0.7 * before_loss
+
+
+def test_resume_after_interrupt_matches_uninterrupted(data, tmp_path, monkeypatch):
+    config = train.load_config(text=TINY)
+    train.run(config, data, tmp_path / "full", what="log", show_progress=False)
+    calls = {"n": 0}
+    real = LoGLoss.forward
+
+    def interrupted(self, output, targets):
+        calls["n"] += 1
+        if calls["n"] == 8:  # after the snapshot at step 6, before step 9's
+            raise KeyboardInterrupt
+        return real(self, output, targets)
+
+    with monkeypatch.context() as m:
+        m.setattr(LoGLoss, "forward", interrupted)
+        with pytest.raises(KeyboardInterrupt):
+            train.run(config, data, tmp_path / "resumed", what="log", show_progress=False)
+    assert (tmp_path / "resumed" / "log_state.pt").exists() and not (tmp_path / "resumed" / "log.pt").exists()
+    train.run(config, data, tmp_path / "resumed", what="log", show_progress=False)
+    a, ea = _state(tmp_path / "full" / "log.pt")
+    b, eb = _state(tmp_path / "resumed" / "log.pt")
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+    assert ea["anchors_deg"] == eb["anchors_deg"]
+
+
+def test_bad_inputs(tmp_path, data):
+    with pytest.raises(ValueError, match="val_every"):
+        train.load_config(text="{val_every: 1}")
+    with pytest.raises(ValueError, match="shift_epochs"):
+        train.load_config(text="{log: {epochs: 2, shift_epochs: 3}}")
+    with pytest.raises(Exception, match="typo"):
+        train.load_config(text="{log: {typo: 1}}")
+    with pytest.raises(FileNotFoundError, match="no shard"):
+        train.TrainingData(tmp_path)
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    np.savez(bad / "shard_00000.npz", points_L=np.zeros((1, 4, 3)))
+    with pytest.raises(ValueError, match="missing arrays"):
+        train.TrainingData(bad)
+    train.run(train.load_config(text=TINY), data, tmp_path / "run", what="heatmap", show_progress=False)
+    with pytest.raises(ValueError, match="different training config"):
+        train.run(train.load_config(text=TINY.replace("epochs: 2, batch_size: 2", "epochs: 3, batch_size: 2")),
+                  data, tmp_path / "run", what="heatmap", show_progress=False)
