@@ -8,7 +8,11 @@ STAMP := $(VENV)/.installed
 OUT ?= runs/station_demo
 export DRAKE_ALLOW_NETWORK ?= meshcat
 
-.PHONY: setup demo test lint clean system-packages
+DATA ?= data/seen600
+TRAIN_OUT ?= runs/train
+WORKERS ?= 2
+
+.PHONY: setup demo test lint clean system-packages weights
 
 setup: system-packages $(STAMP)
 
@@ -32,6 +36,12 @@ demo: setup
 
 test: setup
 	$(PY) -m pytest -q -ra
+
+# Regenerates the shipped weights from the repository alone (about 2 h on 2 cores; both steps resume when rerun).
+weights: setup
+	$(PY) -m flexlog.data --out $(DATA) --scenes 600 --shard_size 10 --workers $(WORKERS)
+	$(PY) -m flexlog.train --data $(DATA) --out $(TRAIN_OUT) --config_file flexlog/weights/train.yaml
+	cp $(TRAIN_OUT)/log.pt $(TRAIN_OUT)/heatmap.pt flexlog/weights/
 
 lint: setup
 	$(VENV)/bin/ruff check .

@@ -1,15 +1,16 @@
 """Grasp detection quality and speed on rendered held-out scenes: FlexLoG (each guidance) vs the antipodal baseline.
 
     python -m experiments.benchmark_detection --out runs/benchmark_detection --scenes 30 \
-        --log_checkpoint path/to/log.pt [--heatmap_checkpoint path/to/heatmap.pt]
+        [--log_checkpoint path/to/log.pt] [--heatmap_checkpoint path/to/heatmap.pt]
 
 For each object split and each held-out seed: pour `--objects` objects of that split onto the table, settle,
 render the station camera with its noise model, run every detector on the same depth image, and score the grasps
 with the GraspNet-1Billion metric on the known meshes and poses (AP, AP0.8, AP0.4). TOAP: mask guidance from the
 label image on one visible object per scene (chosen by the seed). Reports detections per second and the per-stage
-split. Scenes use seeds `--seed_offset + i`, kept apart from the seeds training data uses. Without
-`--log_checkpoint`, FlexLoG runs a seeded untrained model, and the report says so. A scene that fails is recorded
-with its error and the run goes on. Writes report.json and report.md to `--out`.
+split. Scenes use seeds `--seed_offset + i`, kept apart from the seeds training data uses (`python -m flexlog.data`
+derives 31-bit scene seeds from its base seed; `check_held_out` verifies none of them is a benchmark seed). Without
+checkpoints, FlexLoG runs the shipped weights (flexlog/weights). A scene that fails is recorded with its error and
+the run goes on. Writes report.json and report.md to `--out`.
 """
 
 import argparse
@@ -23,11 +24,10 @@ import numpy as np
 import torch
 
 from flexlog.baselines.antipodal import AntipodalDetector
-from flexlog.detector import FlexLoG
+from flexlog.detector import SHIPPED_HEATMAP, SHIPPED_LOG, FlexLoG
 from flexlog.evaluation import SceneObjects, evaluate_scene, scene_point_cloud, summarize, toap
 from flexlog.geometry import Intrinsics
 from flexlog.guidance import Heatmap, Mask, Uniform
-from flexlog.model import LocalGraspModel, LoGConfig
 from station.render import RenderedView, render_scene
 from station.scenario import load_scenario
 from station.scene import scene_for
@@ -41,6 +41,7 @@ class DetectorEntry:
     run: object  # callable(depth, intrinsics, guidance, X_WC, seed) -> GraspSet
     timings: object  # callable() -> dict of the last call's stage times
     guidance: object  # default guidance for AP (None for target-only)
+    toap: bool = True  # also run mask guidance for TOAP (off for a second guidance of the same detector)
 
 
 @dataclass
@@ -55,21 +56,39 @@ class Tally:
 
 def make_detectors(log_checkpoint: Path | None, heatmap_checkpoint: Path | None, k_regions: int
                    ) -> tuple[list[DetectorEntry], str]:
-    if log_checkpoint is not None:
-        flexlog = FlexLoG.from_checkpoint(log_checkpoint, heatmap_checkpoint)
-        weights = f"LoG weights {log_checkpoint}"
-    else:
-        torch.manual_seed(0)
-        flexlog = FlexLoG(LocalGraspModel(LoGConfig()))
-        weights = "an UNTRAINED seeded LoG model (no --log_checkpoint given)"
+    log = log_checkpoint if log_checkpoint is not None else SHIPPED_LOG
+    heatmap = heatmap_checkpoint if heatmap_checkpoint is not None else SHIPPED_HEATMAP
+    flexlog = FlexLoG.from_checkpoint(log, heatmap)
+    weights = f"LoG weights {log}, heatmap weights {heatmap}"
     flexlog.config.max_regions = k_regions
     baseline = AntipodalDetector()
     entries = [DetectorEntry("FlexLoG-uniform", flexlog.detect, lambda: flexlog.last.timings, Uniform())]
     if flexlog.heatmap_model is not None:
         entries.append(DetectorEntry("FlexLoG-heatmap", flexlog.detect, lambda: flexlog.last.timings,
-                                     Heatmap(k=k_regions)))
+                                     Heatmap(k=k_regions), toap=False))
     entries.append(DetectorEntry("antipodal", baseline.detect, lambda: baseline.last_timings, Uniform()))
     return entries, weights
+
+
+def check_held_out(log_checkpoint: Path, seeds: range) -> str:
+    """A sentence on whether any benchmark seed was a training scene seed of the checkpoint's data (read from the
+    data description the trainer stores in the checkpoint). Raises ValueError when one was."""
+    import yaml
+
+    from flexlog.checkpoint import load_checkpoint
+    from flexlog.data.generate import scene_seed
+
+    data = load_checkpoint(log_checkpoint, "log").extra.get("data", {})
+    text = data.get("datagen_config", "") if isinstance(data, dict) else ""
+    if not text:
+        return "the checkpoint does not describe its training data; held-out seeds not verified"
+    config = yaml.safe_load(text) or {}
+    base, n = int(config.get("seed", 0)), int(config.get("scenes", 0))
+    used = {scene_seed(base, s) for s in range(n)}
+    overlap = sorted(set(seeds) & used)
+    if overlap:
+        raise ValueError(f"benchmark seeds {overlap[:5]} were training scenes of {log_checkpoint}")
+    return f"none of the benchmark seeds is among the {n} training scene seeds (base seed {base})"
 
 
 def scene_objects(view: RenderedView) -> SceneObjects:
@@ -81,6 +100,7 @@ def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: in
         heatmap_checkpoint: Path | None, k_regions: int) -> dict:
     torch.set_num_threads(2)
     detectors, weights = make_detectors(log_checkpoint, heatmap_checkpoint, k_regions)
+    held_out = check_held_out(log_checkpoint or SHIPPED_LOG, range(seed_offset, seed_offset + scenes))
     tallies = {(d.name, s): Tally() for d in detectors for s in splits}
     for split in splits:
         for i in range(scenes):
@@ -106,7 +126,7 @@ def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: in
                     tally.stages.append(dict(d.timings()))
                     tally.counts.append(len(grasps))
                     tally.ap.append(evaluate_scene(grasps, truth, cloud=cloud))
-                    if target is not None:
+                    if target is not None and d.toap:
                         mask = Mask(view.label == target.label)
                         target_grasps = d.run(view.depth, intrinsics, mask, view.X_WC, seed)
                         tally.toap.append(toap(target_grasps, truth, target.label, cloud=cloud))
@@ -126,12 +146,13 @@ def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: in
             "stage_ms": {k: 1e3 * float(np.median([st.get(k, 0.0) for st in t.stages])) for k in stage_names},
             "errors": t.errors,
         })
-    report = {"weights": weights, "scenes_per_split": scenes, "objects_per_scene": objects,
+    report = {"weights": weights, "held_out": held_out, "scenes_per_split": scenes, "objects_per_scene": objects,
               "seeds": [seed_offset, seed_offset + scenes - 1], "k_regions": k_regions, "rows": rows}
     out.mkdir(parents=True, exist_ok=True)
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     lines = ["# Detection benchmark", "", f"FlexLoG with {weights}; {scenes} held-out cluttered scenes per split, "
-             f"{objects} objects each, seeds {seed_offset}..{seed_offset + scenes - 1}; K = {k_regions}.", "",
+             f"{objects} objects each, seeds {seed_offset}..{seed_offset + scenes - 1}; K = {k_regions}; "
+             f"{held_out}.", "",
              "| detector | split | AP | AP0.8 | AP0.4 | TOAP | det/s | grasps | errors |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:

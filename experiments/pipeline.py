@@ -16,7 +16,7 @@ from pydrake.systems.framework import Diagram, DiagramBuilder
 from pydrake.systems.primitives import ConstantValueSource
 
 from flexlog.baselines.antipodal import AntipodalDetector
-from flexlog.detector import FlexLoG
+from flexlog.detector import SHIPPED_HEATMAP, SHIPPED_LOG, FlexLoG
 from flexlog.geometry import Intrinsics
 from flexlog.guidance import GuidanceRequest, Heatmap, Uniform
 from flexlog.system import FlexLoGSystem
@@ -34,8 +34,8 @@ class PipelineConfig:
 
     scenario: Scenario = field(default_factory=Scenario)
     detector: str = "flexlog"
-    log_checkpoint: str = ""
-    heatmap_checkpoint: str = ""
+    log_checkpoint: str = ""  # "" = the shipped weights (flexlog/weights)
+    heatmap_checkpoint: str = ""  # "" = the shipped weights
     guidance: str = "heatmap"  # uniform | heatmap (scene-level); target guidance comes through the port
     pick: PickConfig = field(default_factory=PickConfig)
     seed: int = 0
@@ -58,14 +58,13 @@ class PipelineParts:
 def make_detector(config: PipelineConfig):
     if config.detector == "antipodal":
         return AntipodalDetector()
-    if not config.log_checkpoint:
-        raise ValueError("the flexlog detector needs PipelineConfig.log_checkpoint (no shipped weights yet); "
-                         "or use detector: antipodal")
-    for path in (config.log_checkpoint, config.heatmap_checkpoint):
-        if path and not Path(path).is_file():
+    log = Path(config.log_checkpoint) if config.log_checkpoint else SHIPPED_LOG
+    heatmap = Path(config.heatmap_checkpoint) if config.heatmap_checkpoint else SHIPPED_HEATMAP
+    for path in (log, heatmap):
+        if not path.is_file():
             raise FileNotFoundError(f"checkpoint not found: {path}")
     torch.set_num_threads(2)
-    return FlexLoG.from_checkpoint(config.log_checkpoint, config.heatmap_checkpoint or None)
+    return FlexLoG.from_checkpoint(log, heatmap)
 
 
 def default_guidance(config: PipelineConfig, detector) -> GuidanceRequest:

@@ -1,7 +1,8 @@
 """The FlexLoG detector: depth + guidance -> ranked 6-DoF grasps (paper Fig. 4), with per-stage timings.
 
-    detector = FlexLoG.from_checkpoint("log.pt", heatmap_path="heatmap.pt")
-    grasps_W = detector.detect(depth, intrinsics, Uniform(), X_WC=X_WC)
+    detector = FlexLoG.pretrained()  # the weights shipped in flexlog/weights (see its README.md)
+    detector = FlexLoG.from_checkpoint("log.pt", heatmap_path="heatmap.pt")  # or your own
+    grasps_W = detector.detect(depth, intrinsics, Heatmap(), X_WC=X_WC)
 
 Stages: point cloud -> guidance picks region centres -> regions (ball query + FPS, local frames) -> Local Grasp
 model -> decode -> restriction to the target (box / mask / click guidance) -> collision filter against the
@@ -24,6 +25,10 @@ from flexlog.guidance import GuidanceRequest, Heatmap, Uniform, select_centres
 from flexlog.heatmap_net import HeatmapNet, load_heatmap
 from flexlog.model import LocalGraspModel
 from flexlog.regions import RegionConfig, make_regions
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+SHIPPED_LOG = WEIGHTS_DIR / "log.pt"
+SHIPPED_HEATMAP = WEIGHTS_DIR / "heatmap.pt"
 
 
 @dataclass
@@ -70,6 +75,12 @@ class FlexLoG:
         self.config = config or FlexLoGConfig()
         self.gripper = gripper or GripperModel()
         self.last = Detection()
+
+    @staticmethod
+    def pretrained(config: FlexLoGConfig | None = None, heatmap: bool = True) -> "FlexLoG":
+        """The detector with the package's shipped weights (`SHIPPED_LOG`, and `SHIPPED_HEATMAP` unless heatmap is
+        False); flexlog/weights/README.md says how they were trained and how to reproduce them."""
+        return FlexLoG.from_checkpoint(SHIPPED_LOG, SHIPPED_HEATMAP if heatmap else None, config)
 
     @staticmethod
     def from_checkpoint(log_path: str | Path, heatmap_path: str | Path | None = None,

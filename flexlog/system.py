@@ -21,7 +21,8 @@ class FlexLoGSystem(LeafSystem):
     """Ranked grasps in the world frame from a depth image, the camera pose and a guidance request.
 
     `detector` is a `FlexLoG`, or any object with the same `detect(depth, intrinsics, guidance, X_WC=, seed=)`
-    method (e.g. the antipodal baseline), so that every grasp source plugs into a diagram the same way.
+    method (e.g. the antipodal baseline), so that every grasp source plugs into a diagram the same way; None means
+    `FlexLoG.pretrained()`, the shipped weights.
 
     @system{FlexLoGSystem,
       @input_port{depth_image} (ImageDepth32F, metres; 0/NaN/inf = no return),
@@ -35,7 +36,7 @@ class FlexLoGSystem(LeafSystem):
 
     def __init__(self, detector, intrinsics: Intrinsics, seed: int = 0):
         super().__init__()
-        self._detector = detector
+        self._detector = detector if detector is not None else FlexLoG.pretrained()
         self._intrinsics = intrinsics
         self._seed = seed
         w, h = intrinsics.width, intrinsics.height

@@ -56,7 +56,7 @@ class LoGTraining:
 
     model: LoGConfig = field(default_factory=LoGConfig)
     loss: LossWeights = field(default_factory=LossWeights)
-    epochs: int = 6
+    epochs: int = 5
     batch_size: int = 64
     lr: float = 1e-3
     final_lr_ratio: float = 0.02
@@ -86,7 +86,7 @@ class HeatmapTraining:
     batch_size, lr (AdamW, cosine), weight_decay; focal_gamma of `heatmap_loss`; flip: random horizontal flips."""
 
     model: HeatmapConfig = field(default_factory=HeatmapConfig)
-    epochs: int = 30
+    epochs: int = 12
     batch_size: int = 16
     lr: float = 2e-3
     weight_decay: float = 1e-4

@@ -1,0 +1,23 @@
+# The training config of the shipped weights (flexlog/weights/log.pt and heatmap.pt): TrainConfig's defaults,
+# written out. python -m flexlog.train --data DATA --out RUN --config_file flexlog/weights/train.yaml
+seed: 0
+val_every: 10
+threads: 2
+checkpoint_every: 500
+log:
+  epochs: 5
+  batch_size: 64
+  lr: 0.001
+  final_lr_ratio: 0.02
+  warmup_steps: 300
+  weight_decay: 0.01
+  grad_clip: 10.0
+  shift_epochs: 2
+  shift_update_every: 300000
+heatmap:
+  epochs: 12
+  batch_size: 16
+  lr: 0.002
+  weight_decay: 0.0001
+  focal_gamma: 2.0
+  flip: true
