@@ -12,7 +12,7 @@ from pathlib import Path
 import torch
 from pydrake.common.value import AbstractValue
 from pydrake.geometry import Meshcat
-from pydrake.systems.framework import Diagram, DiagramBuilder
+from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import ConstantValueSource
 
 from flexlog.baselines.antipodal import AntipodalDetector
@@ -74,8 +74,13 @@ def default_guidance(config: PipelineConfig, detector) -> GuidanceRequest:
 
 
 def build_pipeline(config: PipelineConfig, meshcat: Meshcat | None = None, scene: Scene | None = None,
-                   guidance: GuidanceRequest | None = None) -> tuple[Diagram, PipelineParts]:
-    """The whole pick-and-place system as one diagram (no free input ports)."""
+                   guidance: GuidanceRequest | None = None, guidance_system: LeafSystem | None = None
+                   ) -> tuple[Diagram, PipelineParts]:
+    """The whole pick-and-place system as one diagram (no free input ports).
+
+    Guidance: a constant `guidance` request, or `guidance_system`, a block with an output port "guidance" whose
+    input ports, any of "label_image", "attempts" and "ur5e.state", are wired to the camera's label image, the
+    controller's attempt reports and the arm state (e.g. `experiments.clicker.ScriptedClicker`)."""
     scenario = config.scenario
     builder = DiagramBuilder()
     station, station_parts = make_station_with_parts(scenario, meshcat=meshcat, scene=scene)
@@ -87,10 +92,22 @@ def build_pipeline(config: PipelineConfig, meshcat: Meshcat | None = None, scene
     builder.Connect(station.GetOutputPort(f"{cam}.depth_image"), flexlog.GetInputPort("depth_image"))
     builder.Connect(station.GetOutputPort(f"{cam}.X_WC"), flexlog.GetInputPort("X_WC"))
     builder.Connect(station.GetOutputPort(f"{cam}.rgb_image"), flexlog.GetInputPort("rgb_image"))
-    request = guidance if guidance is not None else default_guidance(config, detector)
-    source = builder.AddNamedSystem("guidance", ConstantValueSource(AbstractValue.Make(request)))
-    builder.Connect(source.get_output_port(), flexlog.GetInputPort("guidance"))
     controller = builder.AddNamedSystem("controller", PickAndPlaceController(scenario, intrinsics, config.pick))
+    if guidance_system is not None:
+        source = builder.AddNamedSystem("guidance", guidance_system)
+        sources = {"label_image": station.GetOutputPort(f"{cam}.label_image"),
+                   "attempts": controller.GetOutputPort("attempts"),
+                   "ur5e.state": station.GetOutputPort("ur5e.state_estimated")}
+        for i in range(source.num_input_ports()):
+            port = source.get_input_port(i)
+            if port.get_name() not in sources:
+                raise ValueError(f"guidance_system input port {port.get_name()!r} is not one of {list(sources)}")
+            builder.Connect(sources[port.get_name()], port)
+        builder.Connect(source.GetOutputPort("guidance"), flexlog.GetInputPort("guidance"))
+    else:
+        request = guidance if guidance is not None else default_guidance(config, detector)
+        source = builder.AddNamedSystem("guidance", ConstantValueSource(AbstractValue.Make(request)))
+        builder.Connect(source.get_output_port(), flexlog.GetInputPort("guidance"))
     builder.Connect(flexlog.GetOutputPort("grasps_W"), controller.GetInputPort("grasps_W"))
     builder.Connect(station.GetOutputPort(f"{cam}.depth_image"), controller.GetInputPort("depth_image"))
     builder.Connect(station.GetOutputPort(f"{cam}.X_WC"), controller.GetInputPort("X_WC"))

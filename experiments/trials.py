@@ -1,0 +1,543 @@
+"""Scripted real-world-style trials in simulation: the paper's Cluttered, Random Arranged and Click-and-Grasp
+settings (Section V-C, Table IV), with the full stack (station, detector block, OMPL + TOPPRA pick-and-place).
+
+    python -m experiments.trials --out runs/trials --settings cluttered arranged click --scenes 6 \\
+        --objects 7 9 --split novel [--detectors flexlog antipodal] [--workers 2] [--resume]
+    flexlog-trials ...   (the same, as a console script)
+
+Protocol, per scene: `objects` objects (drawn between the two bounds, seeded) of the split (or of the user's mesh
+folder) are poured from a shaken box (`cluttered`, and `click`) or laid out in everyday poses (`arranged`). The
+robot then perceives, picks and drops into the bin again and again. The scene ends when no object is left on the
+table, after `max_failures_in_a_row` (3) failures in a row, or after ceil(attempts_factor x objects) attempts
+(1.5 x). An attempt succeeds when the object it grasped ends in the bin; in `click`, a scripted user
+(`experiments.clicker`) clicks the graspable part of a random visible object before each attempt, the click is
+the detector's guidance, and only that object in the bin counts. Every attempt records why it failed (the
+controller's reason: no grasp found, IK / planning failed, empty grasp, slipped; or the judge's: object dropped
+outside the bin, wrong object) and which objects it knocked off the table.
+
+Ground truth (object poses, the label image for the scripted user) serves the judge and the user only; the robot
+sees the depth image, the camera pose, its joint state and the static environment.
+
+Output (``--out``): results.jsonl (one line per attempt as it is judged, then one per scene), report.md,
+summary.json, plots (success per setting, failure reasons, time per stage), and per scene ``scenes/<key>/``
+with replay.html (Meshcat recording) and first_view.png (the first camera image with every chosen grasp drawn).
+A crash or Ctrl-C loses nothing that was judged; ``--resume`` reruns only unfinished scenes (a scene restarts from
+its beginning; everything is seeded, so the results are the same as an uninterrupted run). A scene whose
+simulation fails is recorded as an error and the run goes on. ``--workers N`` runs scenes in N local processes
+(one Meshcat each); ``--ray_address`` sends them to a Ray cluster (``pip install ray``; optional).
+"""
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+
+SETTINGS = ("cluttered", "arranged", "click")
+DETECTORS = ("flexlog", "antipodal")
+GUIDANCE = ("heatmap", "uniform")
+TABLE_CENTRE_XY = (0.35, 0.0)  # station/models/environment/table.sdf: 1.4 x 1.6 m, top at z = 0
+TABLE_HALF_XY = (0.7, 0.8)
+
+
+class TrialsConfigError(ValueError):
+    """A trials config that cannot run; the message names the field."""
+
+
+@dataclass
+class TrialsConfig:
+    """One invocation of the trials.
+
+    settings: any of cluttered, arranged, click; scenes: scenes per setting (the paper: 6); objects: [min, max]
+    objects per scene, drawn per scene (the paper: 7-9); split: library split (seen, similar, novel) unless
+    mesh_dir names a folder of the user's meshes; detectors: flexlog and / or antipodal (the baseline), each run
+    on the same scenes; guidance: heatmap or uniform (scene-level guidance of flexlog in cluttered / arranged;
+    click uses the clicks); log_checkpoint, heatmap_checkpoint: FlexLoG weights ("" = the shipped ones); planner:
+    an OMPL planner name; seed: base seed of every scene; max_failures_in_a_row, attempts_factor: the stopping
+    rule; max_scene_time: simulated seconds after which a scene is cut off (recorded); replay: write a Meshcat
+    replay per scene; step: simulated seconds between checks of the controller."""
+
+    settings: list[str] = field(default_factory=lambda: list(SETTINGS))
+    scenes: int = 6
+    objects: list[int] = field(default_factory=lambda: [7, 9])
+    split: str = "novel"
+    mesh_dir: str = ""
+    detectors: list[str] = field(default_factory=lambda: ["flexlog"])
+    guidance: str = "heatmap"
+    log_checkpoint: str = ""
+    heatmap_checkpoint: str = ""
+    planner: str = "RRTConnect"
+    seed: int = 0
+    max_failures_in_a_row: int = 3
+    attempts_factor: float = 1.5
+    max_scene_time: float = 300.0
+    replay: bool = True
+    step: float = 0.25
+
+    def validate(self) -> "TrialsConfig":
+        def fail(message):
+            raise TrialsConfigError(message)
+
+        if not self.settings or any(s not in SETTINGS for s in self.settings) or len(set(self.settings)) != len(
+                self.settings):
+            fail(f"settings must be distinct entries of {list(SETTINGS)}, got {self.settings}")
+        if not self.detectors or any(d not in DETECTORS for d in self.detectors) or len(set(self.detectors)) != len(
+                self.detectors):
+            fail(f"detectors must be distinct entries of {list(DETECTORS)}, got {self.detectors}")
+        if self.guidance not in GUIDANCE:
+            fail(f"guidance must be one of {list(GUIDANCE)}, got {self.guidance!r}")
+        if not 1 <= self.scenes <= 1000:
+            fail(f"scenes must be in [1, 1000], got {self.scenes}")
+        if len(self.objects) != 2 or not 1 <= self.objects[0] <= self.objects[1] <= 30:
+            fail(f"objects must be [min, max] with 1 <= min <= max <= 30, got {self.objects}")
+        if self.max_failures_in_a_row < 1 or not self.attempts_factor >= 1.0:
+            fail("max_failures_in_a_row must be >= 1 and attempts_factor >= 1")
+        if not self.max_scene_time > 0 or not 0 < self.step <= 2.0:
+            fail("max_scene_time must be > 0 and step in (0, 2] s")
+        from station.objects.library import SPLITS
+
+        if self.split not in SPLITS:
+            fail(f"split must be one of {list(SPLITS)}, got {self.split!r}")
+        if self.mesh_dir:
+            from station.objects.user_mesh import MeshLoadError, mesh_files_in
+
+            try:
+                files = mesh_files_in(self.mesh_dir)
+            except MeshLoadError as e:
+                fail(f"mesh_dir: {e}")
+            if len(files) < self.objects[0]:
+                fail(f"mesh_dir {self.mesh_dir} holds {len(files)} meshes, fewer than objects[0] = {self.objects[0]}")
+        from planning.ompl_planner import available_planners
+
+        if self.planner not in available_planners():
+            fail(f"planner {self.planner!r} is not an OMPL planner here; available: {available_planners()}")
+        if "flexlog" in self.detectors:
+            for name in ("log_checkpoint", "heatmap_checkpoint"):
+                path = getattr(self, name)
+                if path and not Path(path).is_file():
+                    fail(f"{name}: checkpoint not found: {path}")
+        return self
+
+
+def load_config(file: str | None = None, text: str | None = None, **overrides) -> TrialsConfig:
+    """TrialsConfig from defaults, then `file`, then `text` (YAML), then the non-None `overrides`; validated."""
+    config = TrialsConfig()
+    try:
+        if file:
+            if not Path(file).is_file():
+                raise TrialsConfigError(f"config file not found: {file}")
+            config = yaml_load_typed(schema=TrialsConfig, filename=file, defaults=config)
+        if text:
+            config = yaml_load_typed(schema=TrialsConfig, data=text, defaults=config)
+    except TrialsConfigError:
+        raise
+    except Exception as e:  # the loader names the bad key
+        raise TrialsConfigError(f"bad trials config: {e}") from e
+    changes = {k: v for k, v in overrides.items() if v is not None}
+    return dataclasses.replace(config, **changes).validate()
+
+
+# ------------------------------------------------------------------------------------------------------ jobs
+
+
+@dataclass(frozen=True)
+class SceneJob:
+    detector: str
+    setting: str
+    index: int
+    seed: int
+    n_objects: int
+
+    @property
+    def key(self) -> str:
+        return f"{self.detector}-{self.setting}-{self.index:02d}"
+
+
+def scene_jobs(config: TrialsConfig) -> list[SceneJob]:
+    """Every scene of the run. A scene's seed and object count depend on (seed, setting, index) only, so every
+    detector sees the same scenes."""
+    jobs = []
+    for setting in config.settings:
+        for i in range(config.scenes):
+            rng = np.random.default_rng([config.seed, SETTINGS.index(setting), i, 1234])
+            seed = int(rng.integers(0, 2**31 - 1))
+            n = int(rng.integers(config.objects[0], config.objects[1] + 1))
+            jobs.extend(SceneJob(d, setting, i, seed, n) for d in config.detectors)
+    return jobs
+
+
+def scenario_for(config: TrialsConfig, job: SceneJob):
+    from station.scenario import load_scenario
+
+    mode = "arranged" if job.setting == "arranged" else "cluttered"
+    objects = (f"{{mesh_dir: '{config.mesh_dir}', count: {job.n_objects}}}" if config.mesh_dir
+               else f"{{split: {config.split}, count: {job.n_objects}}}")
+    return load_scenario("demo", text=f"seed: {job.seed}\nobjects: {objects}\nclutter: {{mode: {mode}}}")
+
+
+# ---------------------------------------------------------------------------------------------------- judging
+
+
+def classify(p_W: np.ndarray) -> str:
+    """'bin', 'table' or 'off' (fell off the table) for an object position."""
+    from station.station import BIN_INNER, X_WBIN
+
+    c = X_WBIN.translation()
+    if abs(p_W[0] - c[0]) < BIN_INNER[0] / 2 + 0.01 and abs(p_W[1] - c[1]) < BIN_INNER[1] / 2 + 0.01 and \
+            -0.02 < p_W[2] < BIN_INNER[2] + 0.05:
+        return "bin"
+    on = (abs(p_W[0] - TABLE_CENTRE_XY[0]) < TABLE_HALF_XY[0] and abs(p_W[1] - TABLE_CENTRE_XY[1]) < TABLE_HALF_XY[1]
+          and p_W[2] > -0.03)
+    return "table" if on else "off"
+
+
+def judge(report, before: dict, after: dict, positions: dict, target: str | None) -> tuple[str, str, str | None]:
+    """(outcome 'success' / 'failure', reason, the object the grasp was on) of one controller report.
+    before / after: object name -> 'bin' / 'table' / 'off'; positions: name -> position before the attempt."""
+    grasped = None
+    if report.grasp and positions:
+        centre = np.asarray(report.grasp[13:16])
+        grasped = min(positions, key=lambda n: float(np.linalg.norm(positions[n] - centre)))
+    if report.outcome != "released":
+        return "failure", report.reason or "failed", grasped
+    new_in_bin = [n for n in after if after[n] == "bin" and before.get(n) != "bin"]
+    if target is not None:
+        if target in new_in_bin:
+            return "success", "", target
+        if new_in_bin:
+            return "failure", "wrong object", new_in_bin[0]
+        return "failure", "object dropped outside the bin", grasped
+    if new_in_bin:
+        return "success", "", new_in_bin[0] if grasped not in new_in_bin else grasped
+    return "failure", "object dropped outside the bin", grasped
+
+
+# ----------------------------------------------------------------------------------------------- one scene
+
+
+_MESHCAT = None
+
+
+def _meshcat():
+    global _MESHCAT
+    if _MESHCAT is None:
+        from station.meshcat_tools import start_meshcat
+
+        _MESHCAT = start_meshcat()
+    return _MESHCAT
+
+
+def run_scene(config: TrialsConfig, job: SceneJob, out: Path, emit=None, use_meshcat: bool = True) -> list[dict]:
+    """Runs one scene; returns its records (attempts, then the scene record) and passes each to `emit` as soon as
+    it is judged. Never raises for a failing simulation: the scene record then carries the error."""
+    emit = emit or (lambda record: None)
+    records: list[dict] = []
+    base = {"key": job.key, "detector": job.detector, "setting": job.setting, "scene": job.index, "seed": job.seed}
+    start_wall = time.perf_counter()
+    scene_dir = out / "scenes" / job.key
+    scene_record = {"type": "scene", **base, "objects": job.n_objects}
+    try:
+        scene_record.update(_simulate(config, job, scene_dir, base, records, emit, use_meshcat))
+    except Exception as e:  # one bad scene must not end the run
+        scene_record.update({"error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc(limit=6)})
+    scene_record["wall_s"] = round(time.perf_counter() - start_wall, 2)
+    emit(scene_record)
+    records.append(scene_record)
+    return records
+
+
+def _simulate(config, job, scene_dir: Path, base: dict, records: list, emit, use_meshcat: bool) -> dict:
+    from pydrake.systems.analysis import Simulator
+
+    from experiments.clicker import ScriptedClicker
+    from experiments.pipeline import PipelineConfig, build_pipeline
+    from planning.ompl_planner import PlannerConfig
+    from planning.pick import PickConfig
+    from station.meshcat_tools import save_replay
+    from station.scene import scene_for
+
+    scenario = scenario_for(config, job)
+    t0 = time.perf_counter()
+    scene = scene_for(scenario)
+    settle_s = time.perf_counter() - t0
+    max_attempts = math.ceil(config.attempts_factor * job.n_objects)
+    pick = PickConfig(max_attempts=max_attempts, planner=PlannerConfig(planner=config.planner, seed=job.seed % 10000))
+    pipeline_config = PipelineConfig(scenario=scenario, detector=job.detector, log_checkpoint=config.log_checkpoint,
+                                     heatmap_checkpoint=config.heatmap_checkpoint, guidance=config.guidance,
+                                     pick=pick, seed=job.seed)
+    meshcat = _meshcat() if (use_meshcat and config.replay) else None
+    if meshcat is not None:
+        meshcat.Delete()
+        meshcat.DeleteRecording()
+    clicker = None
+    if job.setting == "click":
+        cam = scenario.camera
+        clicker = ScriptedClicker(cam.width, cam.height, object_labels=[], q_home=scenario.robot.q0, seed=job.seed)
+    diagram, parts = build_pipeline(pipeline_config, meshcat=meshcat, scene=scene, guidance_system=clicker)
+    station_parts = parts.station_parts
+    plant = station_parts.plant
+    bodies = station_parts.object_bodies
+    names = [f"{i:02d}:{m.name}" for i, m in enumerate(station_parts.object_models)]
+    if clicker is not None:
+        clicker.set_object_labels([int(b.index()) for b in bodies])
+    label_to_name = {int(b.index()): n for b, n in zip(bodies, names, strict=True)}
+
+    simulator = Simulator(diagram)
+    context = simulator.get_mutable_context()
+    plant_context = plant.GetMyContextFromRoot(context)
+    station_context = parts.station.GetMyContextFromRoot(context)
+    cam = scenario.camera.name
+    first_rgb = np.array(parts.station.GetOutputPort(f"{cam}.rgb_image").Eval(station_context).data)[:, :, :3].copy()
+    X_WC = parts.station.GetOutputPort(f"{cam}.X_WC").Eval(station_context).GetAsMatrix4()
+    if station_parts.visualizer is not None:
+        station_parts.visualizer.StartRecording()
+
+    def states():
+        poses = [plant.EvalBodyPoseInWorld(plant_context, b).translation() for b in bodies]
+        return {n: classify(p) for n, p in zip(names, poses, strict=True)}, dict(zip(names, poses, strict=True))
+
+    attempts_port = diagram.GetOutputPort("attempts")
+    before, positions = states()
+    judged, failures_in_a_row, t = 0, 0, 0.0
+    chosen = []
+    stop = ""
+    sim_wall = time.perf_counter()
+    while not stop:
+        t = round(t + config.step, 6)
+        simulator.AdvanceTo(t)
+        reports = attempts_port.Eval(context)
+        # Judge a report once the released object had time to land (0.5 s after the report).
+        while judged < len(reports) and t - reports[judged].end_time >= 0.5:
+            report = reports[judged]
+            after, new_positions = states()
+            target = None
+            if clicker is not None:
+                history = clicker.state(clicker.GetMyContextFromRoot(context)).history
+                clicks = {a: (lab, u, v) for a, lab, u, v in history}
+                label = clicks.get(report.attempt, (-1, 0, 0))[0]
+                target = label_to_name.get(label, "nothing visible")
+            outcome, reason, grasped = judge(report, before, after, positions, target)
+            knocked = sorted(n for n in after if after[n] == "off" and before.get(n) != "off")
+            record = {"type": "attempt", **base, "attempt": report.attempt, "target": target,
+                      "grasped_object": grasped, "grasp": [round(float(x), 6) for x in report.grasp],
+                      "detection_s": round(report.detection_time, 4), "planning_s": round(report.planning_time, 4),
+                      "execution_s": round(report.end_time - report.start_time, 3),
+                      "candidates_tried": report.candidates_tried, "outcome": outcome, "reason": reason,
+                      "knocked_off": knocked, "sim_time": round(report.end_time, 3)}
+            if clicker is not None:
+                lab, u, v = clicks.get(report.attempt, (-1, 0, 0))
+                record["click"] = [int(u), int(v)]
+            emit(record)
+            records.append(record)
+            if report.grasp:
+                chosen.append((report.grasp, outcome == "success"))
+            failures_in_a_row = 0 if outcome == "success" else failures_in_a_row + 1
+            before, positions = after, new_positions
+            judged += 1
+            if not any(s == "table" for s in before.values()):
+                stop = "table cleared"
+            elif failures_in_a_row >= config.max_failures_in_a_row:
+                stop = f"{failures_in_a_row} failures in a row"
+            elif judged >= max_attempts:
+                stop = f"attempt limit ({max_attempts})"
+            if stop:
+                break
+        if not stop and t >= config.max_scene_time:
+            stop = f"simulated time limit ({config.max_scene_time:.0f} s)"
+    sim_wall = time.perf_counter() - sim_wall
+    scene_dir.mkdir(parents=True, exist_ok=True)
+    files = {}
+    from experiments.trial_report import draw_grasps
+
+    files["first_view"] = str(draw_grasps(scene_dir / "first_view.png", first_rgb, X_WC,
+                                          scenario.camera.intrinsics(), chosen))
+    if station_parts.visualizer is not None:
+        files["replay"] = str(save_replay(meshcat, station_parts.visualizer, scene_dir / "replay.html"))
+    final, _ = states()
+    return {"attempts": judged, "successes": sum(r["outcome"] == "success" for r in records),
+            "in_bin": sum(s == "bin" for s in final.values()), "off_table": sum(s == "off" for s in final.values()),
+            "left_on_table": sum(s == "table" for s in final.values()),
+            "cleared": not any(s == "table" for s in final.values()), "stop": stop,
+            "sim_time": round(t, 2), "settle_s": round(settle_s, 2), "sim_wall_s": round(sim_wall, 2),
+            "object_names": names, "files": {k: os.path.relpath(v, scene_dir.parent.parent) for k, v in files.items()}}
+
+
+# ------------------------------------------------------------------------------------------------------ run
+
+
+def read_results(path: Path) -> list[dict]:
+    """The records of results.jsonl; a torn last line (a crash mid-write) is ignored."""
+    if not path.exists():
+        return []
+    records = []
+    for line in path.read_text().splitlines():
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return records
+
+
+def _prepare_out(out: Path, config: TrialsConfig, resume: bool) -> list[dict]:
+    """Creates the run folder; returns the records of finished scenes to keep (resume) or [] (fresh)."""
+    out.mkdir(parents=True, exist_ok=True)
+    text = yaml_dump_typed(config)
+    file = out / "config.yaml"
+    results = out / "results.jsonl"
+    if file.exists() or results.exists():
+        if not resume:
+            raise TrialsConfigError(f"{out} already holds a run; pass --resume to continue it or use another --out")
+        if file.exists() and file.read_text() != text:
+            raise TrialsConfigError(f"{file} was written by a different trials config; use the same config to "
+                                    "resume, or another --out")
+    tmp = file.with_name(".config.yaml.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, file)
+    records = read_results(results)
+    done = {r["key"] for r in records if r.get("type") == "scene"}
+    kept = [r for r in records if r.get("key") in done]
+    tmp = results.with_name(".results.jsonl.tmp")  # drop the attempts of unfinished scenes: they are rerun
+    tmp.write_text("".join(json.dumps(r) + "\n" for r in kept))
+    os.replace(tmp, results)
+    return kept
+
+
+def _append(path: Path, record: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+        f.flush()
+
+
+def _worker(args) -> list[dict]:
+    config_text, job, out, replay = args
+    config = yaml_load_typed(schema=TrialsConfig, data=config_text, defaults=TrialsConfig())
+    results = Path(out) / "results.jsonl"
+    import torch
+
+    torch.set_num_threads(1)
+    return run_scene(config, job, Path(out), emit=lambda r: _append(results, r), use_meshcat=replay)
+
+
+def run(config: TrialsConfig, out: str | os.PathLike, workers: int = 1, resume: bool = False,
+        ray_address: str | None = None, show_progress: bool = True) -> dict:
+    """Runs every unfinished scene of `config` into `out` and writes the report; returns the summary."""
+    from tqdm import tqdm
+
+    from experiments.trial_report import write_report
+
+    out = Path(out)
+    kept = _prepare_out(out, config, resume)
+    done = {r["key"] for r in kept if r.get("type") == "scene"}
+    todo = [j for j in scene_jobs(config) if j.key not in done]
+    results = out / "results.jsonl"
+    n_attempts = sum(r.get("type") == "attempt" for r in kept)
+    n_success = sum(r.get("outcome") == "success" for r in kept)
+    bar = tqdm(total=len(todo) + len(done), initial=len(done), unit="scene", disable=not show_progress)
+    start = time.perf_counter()
+
+    def tally(record):
+        nonlocal n_attempts, n_success
+        if record.get("type") == "attempt":
+            n_attempts += 1
+            n_success += record["outcome"] == "success"
+            bar.set_postfix(attempts=n_attempts, success=f"{100 * n_success / n_attempts:.0f}%")
+        elif record.get("type") == "scene":
+            bar.update(1)
+
+    try:
+        if ray_address:
+            _run_ray(config, todo, out, ray_address, results, tally)
+        elif workers <= 1:
+            for job in todo:
+                run_scene(config, job, out, emit=lambda r: (_append(results, r), tally(r)))
+        else:
+            import multiprocessing
+
+            text = yaml_dump_typed(config)
+            ctx = multiprocessing.get_context("spawn")
+            with ctx.Pool(workers) as pool:
+                for records in pool.imap_unordered(_worker, [(text, j, str(out), config.replay) for j in todo]):
+                    for r in records:
+                        tally(r)
+    finally:
+        bar.close()
+    wall = time.perf_counter() - start
+    summary = write_report(out, config, read_results(results), wall_s=wall)
+    return summary
+
+
+def _run_ray(config, jobs, out: Path, address: str, results: Path, tally) -> None:
+    try:
+        import ray
+    except ImportError as e:
+        raise TrialsConfigError("--ray_address needs Ray: pip install 'ray[default]' (an optional extra)") from e
+    ray.init(address=address)
+    text = yaml_dump_typed(config)
+
+    @ray.remote(num_cpus=1)
+    def remote_scene(job):
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as tmp:  # the cluster node writes locally; records come back
+            cfg = yaml_load_typed(schema=TrialsConfig, data=text, defaults=TrialsConfig())
+            cfg = dataclasses.replace(cfg, replay=False)
+            return run_scene(cfg, job, Path(tmp), use_meshcat=False)
+
+    pending = [remote_scene.remote(j) for j in jobs]
+    while pending:
+        ready, pending = ray.wait(pending, num_returns=1)
+        for records in ray.get(ready):
+            for r in records:
+                _append(results, r)
+                tally(r)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m experiments.trials", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", required=True, type=Path, help="run folder")
+    parser.add_argument("--config_file", help="YAML file of a TrialsConfig")
+    parser.add_argument("--config_text", help="YAML overrides, e.g. '{max_failures_in_a_row: 2}'")
+    parser.add_argument("--settings", nargs="+", choices=SETTINGS)
+    parser.add_argument("--scenes", type=int, help="scenes per setting")
+    parser.add_argument("--objects", type=int, nargs=2, metavar=("MIN", "MAX"), help="objects per scene")
+    parser.add_argument("--split", help="object split: seen, similar, novel")
+    parser.add_argument("--mesh_dir", help="a folder of your own meshes instead of a split")
+    parser.add_argument("--detectors", nargs="+", choices=DETECTORS, help="flexlog and/or antipodal")
+    parser.add_argument("--guidance", choices=GUIDANCE)
+    parser.add_argument("--log_checkpoint")
+    parser.add_argument("--heatmap_checkpoint")
+    parser.add_argument("--planner")
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--no_replay", action="store_true", help="skip Meshcat and the replays")
+    parser.add_argument("--workers", type=int, default=1, help="local processes, one Meshcat each")
+    parser.add_argument("--ray_address", help="run the scenes on this Ray cluster (optional extra: ray)")
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out")
+    parser.add_argument("--no_progress", action="store_true")
+    args = parser.parse_args(argv)
+    try:
+        config = load_config(args.config_file, args.config_text, settings=args.settings, scenes=args.scenes,
+                             objects=list(args.objects) if args.objects else None, split=args.split,
+                             mesh_dir=args.mesh_dir, detectors=args.detectors, guidance=args.guidance,
+                             log_checkpoint=args.log_checkpoint, heatmap_checkpoint=args.heatmap_checkpoint,
+                             planner=args.planner, seed=args.seed, replay=False if args.no_replay else None)
+        summary = run(config, args.out, workers=args.workers, resume=args.resume, ray_address=args.ray_address,
+                      show_progress=not args.no_progress)
+    except TrialsConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print((args.out / "report.md").read_text())
+    print(f"run folder: {args.out}  ({summary['wall_s']:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,137 @@
+"""The trials program (experiments.trials): a tiny run end to end, resume, and bad configs."""
+
+import json
+
+import numpy as np
+import pytest
+
+from experiments import trials
+from experiments.trial_report import summarize
+from experiments.trials import TrialsConfigError, judge, load_config
+
+TIMING_KEYS = {"detection_s", "planning_s", "wall_s", "sim_wall_s", "settle_s", "traceback"}
+
+
+def _tiny(**overrides):
+    args = dict(settings=["cluttered", "click"], scenes=1, objects=[1, 2], detectors=["antipodal"], replay=False)
+    args.update(overrides)
+    return load_config(**args)
+
+
+def _strip(records):
+    return sorted(json.dumps({k: v for k, v in r.items() if k not in TIMING_KEYS}, sort_keys=True)
+                   for r in records)
+
+
+@pytest.mark.slow
+def test_tiny_trial_end_to_end_with_report(tmp_path):
+    config = _tiny(replay=True, settings=["click"], objects=[2, 2])
+    summary = trials.run(config, tmp_path, show_progress=False)
+    records = trials.read_results(tmp_path / "results.jsonl")
+    attempts = [r for r in records if r["type"] == "attempt"]
+    (scene,) = [r for r in records if r["type"] == "scene"]
+    assert "error" not in scene, scene.get("traceback")
+    assert 1 <= len(attempts) <= 3 and scene["attempts"] == len(attempts)
+    for a in attempts:
+        assert a["target"] is not None and len(a["click"]) == 2 and a["outcome"] in ("success", "failure")
+        assert a["outcome"] == "success" or a["reason"]
+    row = summary["results"]["antipodal"]["click"]
+    assert row["attempts"] == len(attempts) and row["successes"] == sum(a["outcome"] == "success" for a in attempts)
+    assert row["cleared"] == int(scene["cleared"]) and scene["in_bin"] + scene["left_on_table"] + \
+        scene["off_table"] == 2
+    report = (tmp_path / "report.md").read_text()
+    assert "Click-and-Grasp" in report and "Success / Attempt" in report
+    for name in ("summary.json", "success_per_setting.png", "failure_reasons.png", "time_per_stage.png",
+                 f"scenes/{scene['key']}/first_view.png", f"scenes/{scene['key']}/replay.html"):
+        assert (tmp_path / name).stat().st_size > 1000, name
+
+
+@pytest.mark.slow
+def test_resume_after_interrupt_gives_the_same_results(tmp_path, monkeypatch):
+    config = _tiny(objects=[1, 1])
+    trials.run(config, tmp_path / "full", show_progress=False)
+    full = trials.read_results(tmp_path / "full" / "results.jsonl")
+    assert sum(r["type"] == "scene" for r in full) == 2
+    real = trials._append
+    count = {"n": 0}
+
+    def crashing(path, record):
+        real(path, record)
+        count["n"] += 1
+        if count["n"] == len(full) - 1:  # the second scene's last attempt is written, its scene record is not
+            raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(trials, "_append", crashing)
+        with pytest.raises(KeyboardInterrupt):
+            trials.run(config, tmp_path / "cut", show_progress=False)
+    partial = trials.read_results(tmp_path / "cut" / "results.jsonl")
+    assert sum(r["type"] == "scene" for r in partial) == 1
+    with pytest.raises(TrialsConfigError, match="--resume"):
+        trials.run(config, tmp_path / "cut", show_progress=False)
+    trials.run(config, tmp_path / "cut", resume=True, show_progress=False)
+    assert _strip(trials.read_results(tmp_path / "cut" / "results.jsonl")) == _strip(full)
+
+
+def test_bad_configs_fail_before_any_simulation(tmp_path):
+    with pytest.raises(TrialsConfigError, match="mesh folder not found"):
+        load_config(mesh_dir=str(tmp_path / "missing"))
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(TrialsConfigError, match="empty"):
+        load_config(mesh_dir=str(tmp_path / "empty"))
+    with pytest.raises(TrialsConfigError, match="settings"):
+        load_config(settings=["clutterd"])
+    with pytest.raises(TrialsConfigError, match="objects"):
+        load_config(objects=[5, 3])
+    with pytest.raises(TrialsConfigError, match="planner"):
+        load_config(planner="NoSuchPlanner")
+    with pytest.raises(TrialsConfigError, match="checkpoint not found"):
+        load_config(log_checkpoint=str(tmp_path / "nope.pt"))
+    with pytest.raises(TrialsConfigError, match="bad trials config"):
+        load_config(text="{scenes: 2, typo: 1}")
+    with pytest.raises(TrialsConfigError, match="config file not found"):
+        load_config(file=str(tmp_path / "none.yaml"))
+    assert trials.main(["--out", str(tmp_path / "x"), "--settings", "click", "--objects", "4", "2",
+                        "--no_progress"]) == 2
+    assert not (tmp_path / "x").exists()
+
+
+def test_scene_jobs_share_seeds_across_detectors():
+    config = load_config(detectors=["flexlog", "antipodal"], scenes=3)
+    jobs = trials.scene_jobs(config)
+    assert len(jobs) == 3 * 3 * 2
+    by = {}
+    for j in jobs:
+        by.setdefault((j.setting, j.index), set()).add((j.seed, j.n_objects))
+    assert all(len(v) == 1 for v in by.values())  # the same scene for both detectors
+    assert all(7 <= j.n_objects <= 9 for j in jobs) and len({j.seed for j in jobs}) == 9
+
+
+class _Report:
+    def __init__(self, outcome, reason="", grasp=None):
+        self.outcome, self.reason, self.grasp = outcome, reason, grasp or []
+
+
+def test_judge_outcomes():
+    pos = {"a": np.array([0.5, 0.0, 0.02]), "b": np.array([0.6, 0.1, 0.02])}
+    grasp_on_a = [0.0] * 13 + [0.5, 0.0, 0.02, -1.0]
+    table = {"a": "table", "b": "table"}
+    a_in = {"a": "bin", "b": "table"}
+    assert judge(_Report("released", grasp=grasp_on_a), table, a_in, pos, None) == ("success", "", "a")
+    assert judge(_Report("released", grasp=grasp_on_a), table, a_in, pos, "b") == ("failure", "wrong object", "a")
+    assert judge(_Report("released", grasp=grasp_on_a), table, a_in, pos, "a")[0] == "success"
+    assert judge(_Report("released", grasp=grasp_on_a), table, table, pos, None) == \
+        ("failure", "object dropped outside the bin", "a")
+    assert judge(_Report("failed", "no grasp found"), table, table, pos, None) == \
+        ("failure", "no grasp found", None)
+
+
+def test_summary_counts():
+    recs = [{"type": "attempt", "detector": "flexlog", "setting": "cluttered", "outcome": o, "reason": r,
+             "detection_s": 0.1, "planning_s": 0.2, "execution_s": 8.0}
+            for o, r in [("success", ""), ("failure", "no grasp found"), ("success", "")]]
+    recs.append({"type": "scene", "detector": "flexlog", "setting": "cluttered", "objects": 2, "cleared": True,
+                 "in_bin": 2, "off_table": 0, "wall_s": 30.0, "key": "k"})
+    row = summarize(recs, ["cluttered"], ["flexlog"])["flexlog"]["total"]
+    assert (row["attempts"], row["successes"], row["cleared"], row["scenes"]) == (3, 2, 1, 1)
+    assert row["failure_reasons"] == {"no grasp found": 1} and row["success_rate"] == pytest.approx(2 / 3)
