@@ -46,12 +46,19 @@ def test_tiny_trial_end_to_end_with_report(tmp_path):
         assert (tmp_path / name).stat().st_size > 1000, name
 
 
+@pytest.fixture(scope="module")
+def serial_run(tmp_path_factory):
+    """Two one-object scenes (cluttered, click) run serially, uninterrupted."""
+    out = tmp_path_factory.mktemp("serial")
+    trials.run(_tiny(objects=[1, 1]), out, show_progress=False)
+    return trials.read_results(out / "results.jsonl")
+
+
 @pytest.mark.slow
-def test_resume_after_interrupt_gives_the_same_results(tmp_path, monkeypatch):
+def test_resume_after_interrupt_gives_the_same_results(tmp_path, monkeypatch, serial_run):
     config = _tiny(objects=[1, 1])
-    trials.run(config, tmp_path / "full", show_progress=False)
-    full = trials.read_results(tmp_path / "full" / "results.jsonl")
-    assert sum(r["type"] == "scene" for r in full) == 2
+    full = serial_run
+    assert sum(r["type"] == "scene" for r in full) == 2 and all("error" not in r for r in full)
     real = trials._append
     count = {"n": 0}
 
@@ -71,6 +78,12 @@ def test_resume_after_interrupt_gives_the_same_results(tmp_path, monkeypatch):
         trials.run(config, tmp_path / "cut", show_progress=False)
     trials.run(config, tmp_path / "cut", resume=True, show_progress=False)
     assert _strip(trials.read_results(tmp_path / "cut" / "results.jsonl")) == _strip(full)
+
+
+@pytest.mark.slow
+def test_workers_give_the_serial_results(tmp_path, serial_run):
+    trials.run(_tiny(objects=[1, 1]), tmp_path, workers=2, show_progress=False)
+    assert _strip(trials.read_results(tmp_path / "results.jsonl")) == _strip(serial_run)
 
 
 def test_bad_configs_fail_before_any_simulation(tmp_path):
