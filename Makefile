@@ -5,14 +5,14 @@ VENV := .venv
 PY := $(VENV)/bin/python
 DEB_PACKAGES := libegl1 libgl1 libgomp1 libusb-1.0-0 chromium chromium-driver
 STAMP := $(VENV)/.installed
-OUT ?= runs/station_demo
+OUT ?= runs/demo
 export DRAKE_ALLOW_NETWORK ?= meshcat
 
 DATA ?= data/seen600
 TRAIN_OUT ?= runs/train
 WORKERS ?= 2
 
-.PHONY: setup demo test lint clean system-packages weights
+.PHONY: setup demo station-demo test lint clean system-packages weights
 
 setup: system-packages $(STAMP)
 
@@ -31,8 +31,13 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e ".[dev]"
 	@touch $(STAMP)
 
+# The main job, short: one Cluttered scene of 5 novel objects with the shipped FlexLoG weights.
 demo: setup
-	$(PY) -m station --out_dir $(OUT)
+	$(PY) -m experiments.trials --out $(OUT) --settings cluttered --scenes 1 --objects 5 5 --split novel --overwrite
+
+# The station alone: settle clutter, exercise the gripper and arm, render the camera.
+station-demo: setup
+	$(PY) -m station --out_dir runs/station_demo
 
 test: setup
 	$(PY) -m pytest -q -ra

@@ -69,6 +69,7 @@ def summarize(records: list[dict], settings: list[str], detectors: list[str]) ->
                 "scenes": len(s), "cleared": sum(bool(r.get("cleared")) for r in ok), "errors": len(s) - len(ok),
                 "objects": sum(r["objects"] for r in ok), "in_bin": sum(r.get("in_bin", 0) for r in ok),
                 "off_table": sum(r.get("off_table", 0) for r in ok),
+                "attempts_with_robot_contacts": sum(bool(r.get("robot_contacts")) for r in a),
                 "failure_reasons": dict(Counter(r["reason"] for r in a if r["outcome"] != "success").most_common()),
                 "median_detection_s": median("detection_s"), "median_planning_s": median("planning_s"),
                 "median_execution_s": median("execution_s"), "median_scene_wall_s": median("wall_s", ok),
@@ -107,7 +108,9 @@ def write_report(out: Path, config, records: list[dict], wall_s: float = float("
                          f"| {r['in_bin']}/{r['objects']} | {r['off_table']} |")
         total = table[det]["total"]
         reasons = ", ".join(f"{k} x{v}" for k, v in total["failure_reasons"].items()) or "none"
-        lines += ["", f"Failures: {reasons}.", "",
+        contacts = total["attempts_with_robot_contacts"]
+        lines += ["", f"Failures: {reasons}. Attempts in which the arm or the palm touched the table, the bin or an "
+                  f"object (sampled every {config.step} s): {contacts}.", "",
                   f"Median per attempt: detection {1e3 * total['median_detection_s']:.0f} ms, planning "
                   f"{1e3 * total['median_planning_s']:.0f} ms, execution {total['median_execution_s']:.1f} s "
                   f"(simulated); median scene wall time {total['median_scene_wall_s']:.0f} s.", ""]

@@ -305,6 +305,9 @@ def _simulate(config, job, scene_dir: Path, base: dict, records: list, emit, use
         return {n: classify(p) for n, p in zip(names, poses, strict=True)}, dict(zip(names, poses, strict=True))
 
     attempts_port = diagram.GetOutputPort("attempts")
+    contacts_port = parts.station.GetOutputPort("contact_results")
+    watched = _robot_bodies_to_watch(plant, station_parts)
+    collisions: set[str] = set()  # robot-environment contacts seen since the last judged attempt
     before, positions = states()
     judged, failures_in_a_row, t = 0, 0, 0.0
     chosen = []
@@ -313,6 +316,7 @@ def _simulate(config, job, scene_dir: Path, base: dict, records: list, emit, use
     while not stop:
         t = round(t + config.step, 6)
         simulator.AdvanceTo(t)
+        collisions |= _robot_contacts(contacts_port.Eval(station_context), plant, watched)
         reports = attempts_port.Eval(context)
         # Judge a report once the released object had time to land (0.5 s after the report).
         while judged < len(reports) and t - reports[judged].end_time >= 0.5:
@@ -331,7 +335,8 @@ def _simulate(config, job, scene_dir: Path, base: dict, records: list, emit, use
                       "detection_s": round(report.detection_time, 4), "planning_s": round(report.planning_time, 4),
                       "execution_s": round(report.end_time - report.start_time, 3),
                       "candidates_tried": report.candidates_tried, "outcome": outcome, "reason": reason,
-                      "knocked_off": knocked, "sim_time": round(report.end_time, 3)}
+                      "knocked_off": knocked, "robot_contacts": sorted(collisions),
+                      "sim_time": round(report.end_time, 3)}
             if clicker is not None:
                 lab, u, v = clicks.get(report.attempt, (-1, 0, 0))
                 record["click"] = [int(u), int(v)]
@@ -341,6 +346,7 @@ def _simulate(config, job, scene_dir: Path, base: dict, records: list, emit, use
                 chosen.append((report.grasp, outcome == "success"))
             failures_in_a_row = 0 if outcome == "success" else failures_in_a_row + 1
             before, positions = after, new_positions
+            collisions = set()
             judged += 1
             if not any(s == "table" for s in before.values()):
                 stop = "table cleared"
@@ -370,6 +376,31 @@ def _simulate(config, job, scene_dir: Path, base: dict, records: list, emit, use
             "object_names": names, "files": {k: os.path.relpath(v, scene_dir.parent.parent) for k, v in files.items()}}
 
 
+def _robot_bodies_to_watch(plant, station_parts) -> dict[int, str]:
+    """Robot bodies whose contacts count as collisions: every arm link, and the gripper's bodies except the
+    fingers (the fingers touch what they grasp)."""
+    watched = {}
+    for instance in (station_parts.arm, station_parts.gripper):
+        for index in plant.GetBodyIndices(instance):
+            body = plant.get_body(index)
+            if instance == station_parts.gripper and ("finger" in body.name() or "pad" in body.name()):
+                continue
+            watched[int(index)] = body.name()
+    return watched
+
+
+def _robot_contacts(contact_results, plant, watched: dict[int, str]) -> set[str]:
+    """'robot body / other body' for each point contact of a watched robot body (sampled every step)."""
+    found = set()
+    for i in range(contact_results.num_point_pair_contacts()):
+        info = contact_results.point_pair_contact_info(i)
+        pair = (info.bodyA_index(), info.bodyB_index())
+        for mine, other in (pair, pair[::-1]):
+            if int(mine) in watched and int(other) not in watched:
+                found.add(f"{watched[int(mine)]} / {plant.get_body(other).name()}")
+    return found
+
+
 # ------------------------------------------------------------------------------------------------------ run
 
 
@@ -386,9 +417,16 @@ def read_results(path: Path) -> list[dict]:
     return records
 
 
-def _prepare_out(out: Path, config: TrialsConfig, resume: bool) -> list[dict]:
-    """Creates the run folder; returns the records of finished scenes to keep (resume) or [] (fresh)."""
+def _prepare_out(out: Path, config: TrialsConfig, resume: bool, overwrite: bool = False) -> list[dict]:
+    """Creates the run folder; returns the records of finished scenes to keep (resume) or [] (fresh). overwrite:
+    forget an earlier run in `out` (its results, config, report and scene folders)."""
     out.mkdir(parents=True, exist_ok=True)
+    if overwrite and not resume:
+        import shutil
+
+        for name in ("results.jsonl", "config.yaml", "report.md", "summary.json"):
+            (out / name).unlink(missing_ok=True)
+        shutil.rmtree(out / "scenes", ignore_errors=True)
     text = yaml_dump_typed(config)
     file = out / "config.yaml"
     results = out / "results.jsonl"
@@ -427,14 +465,14 @@ def _worker(args) -> list[dict]:
 
 
 def run(config: TrialsConfig, out: str | os.PathLike, workers: int = 1, resume: bool = False,
-        ray_address: str | None = None, show_progress: bool = True) -> dict:
+        ray_address: str | None = None, show_progress: bool = True, overwrite: bool = False) -> dict:
     """Runs every unfinished scene of `config` into `out` and writes the report; returns the summary."""
     from tqdm import tqdm
 
     from experiments.trial_report import write_report
 
     out = Path(out)
-    kept = _prepare_out(out, config, resume)
+    kept = _prepare_out(out, config, resume, overwrite)
     done = {r["key"] for r in kept if r.get("type") == "scene"}
     todo = [j for j in scene_jobs(config) if j.key not in done]
     results = out / "results.jsonl"
@@ -521,6 +559,7 @@ def main(argv=None) -> int:
     parser.add_argument("--workers", type=int, default=1, help="local processes, one Meshcat each")
     parser.add_argument("--ray_address", help="run the scenes on this Ray cluster (optional extra: ray)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out")
+    parser.add_argument("--overwrite", action="store_true", help="replace an earlier run in --out")
     parser.add_argument("--no_progress", action="store_true")
     args = parser.parse_args(argv)
     try:
@@ -530,7 +569,7 @@ def main(argv=None) -> int:
                              log_checkpoint=args.log_checkpoint, heatmap_checkpoint=args.heatmap_checkpoint,
                              planner=args.planner, seed=args.seed, replay=False if args.no_replay else None)
         summary = run(config, args.out, workers=args.workers, resume=args.resume, ray_address=args.ray_address,
-                      show_progress=not args.no_progress)
+                      show_progress=not args.no_progress, overwrite=args.overwrite)
     except TrialsConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
