@@ -55,6 +55,17 @@ class PipelineParts:
     controller: PickAndPlaceController
 
 
+def station_workspace(scenario: Scenario, margin: float = 0.15) -> list[float]:
+    """The detector's workspace box in the world (FlexLoGConfig.workspace): the clutter region grown by `margin`,
+    kept off the drop bin and the robot's base, up to 0.4 m above the table. Static environment only."""
+    from station.station import BIN_INNER, X_WBIN
+
+    (cx, cy), (ex, ey) = scenario.clutter.center, scenario.clutter.extent
+    x0, x1, y0, y1 = cx - ex / 2 - margin, cx + ex / 2 + margin, cy - ey / 2 - margin, cy + ey / 2 + margin
+    bin_y = X_WBIN.translation()[1] + BIN_INNER[1] / 2 + 0.02  # the bin's far wall (it sits at -y)
+    return [max(x0, 0.15), x1, max(y0, bin_y), y1, -0.05, 0.4]
+
+
 def make_detector(config: PipelineConfig):
     if config.detector == "antipodal":
         return AntipodalDetector()
@@ -64,7 +75,9 @@ def make_detector(config: PipelineConfig):
         if not path.is_file():
             raise FileNotFoundError(f"checkpoint not found: {path}")
     torch.set_num_threads(2)
-    return FlexLoG.from_checkpoint(log, heatmap)
+    detector = FlexLoG.from_checkpoint(log, heatmap)
+    detector.config.workspace = station_workspace(config.scenario)
+    return detector
 
 
 def default_guidance(config: PipelineConfig, detector) -> GuidanceRequest:

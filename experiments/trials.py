@@ -524,15 +524,19 @@ def _run_ray(config, jobs, out: Path, address: str, results: Path, tally) -> Non
     def remote_scene(job):
         import tempfile
 
-        with tempfile.TemporaryDirectory() as tmp:  # the cluster node writes locally; records come back
+        with tempfile.TemporaryDirectory() as tmp:  # the node writes locally; records and files come back
             cfg = yaml_load_typed(schema=TrialsConfig, data=text, defaults=TrialsConfig())
-            cfg = dataclasses.replace(cfg, replay=False)
-            return run_scene(cfg, job, Path(tmp), use_meshcat=False)
+            records = run_scene(cfg, job, Path(tmp), use_meshcat=cfg.replay)
+            files = {str(p.relative_to(tmp)): p.read_bytes() for p in Path(tmp).rglob("*") if p.is_file()}
+            return records, files
 
     pending = [remote_scene.remote(j) for j in jobs]
     while pending:
         ready, pending = ray.wait(pending, num_returns=1)
-        for records in ray.get(ready):
+        for records, files in ray.get(ready):
+            for name, data in files.items():
+                (out / name).parent.mkdir(parents=True, exist_ok=True)
+                (out / name).write_bytes(data)
             for r in records:
                 _append(results, r)
                 tally(r)

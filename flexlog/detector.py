@@ -9,6 +9,7 @@ model -> decode -> restriction to the target (box / mask / click guidance) -> co
 observed points with the gripper boxes -> NMS -> ranking. Knows nothing of Drake (`flexlog/system.py` adapts it).
 """
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,10 +21,11 @@ from flexlog.checkpoint import load_log
 from flexlog.decode import DecodeConfig, decode
 from flexlog.geometry import Intrinsics, check_depth, depth_to_points, project
 from flexlog.grasp import GraspSet, nms
-from flexlog.gripper import GripperModel, check_grasps
+from flexlog.gripper import GripperModel, check_grasps, collides_with_plane
 from flexlog.guidance import GuidanceRequest, Heatmap, Uniform, select_centres
 from flexlog.heatmap_net import HeatmapNet, load_heatmap
 from flexlog.model import LocalGraspModel
+from flexlog.pointops import fit_support_plane
 from flexlog.regions import RegionConfig, make_regions
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
@@ -47,8 +49,22 @@ class FlexLoGConfig:
     max_candidates: int = 2000
     collision_filter: bool = True
     collision_stride: int = 1  # use every n-th pixel's point (rows and columns) for the collision check
+    # The support plane (the table): the dominant plane of the observed cloud (RANSAC). Grasps whose gripper
+    # boxes reach below it are dropped (the cloud cannot show the table hidden under an object), and its points
+    # do not count as something between the fingers.
+    support_plane: bool = True
+    plane_threshold: float = 0.006  # m: RANSAC inlier distance; points this close to the plane are "table"
+    min_between: int = 10  # observed off-plane points between the fingers, at collision_stride spacing
+    # Workspace box [x_min, x_max, y_min, y_max, z_min, z_max] (m) in the world frame (used only when detect gets
+    # X_WC): region centres and grasp centres outside it are dropped, so fixtures (the robot, a bin) are never
+    # grasp candidates. Empty: no box.
+    workspace: list[float] = field(default_factory=list)
 
     def __post_init__(self):
+        if self.workspace and (len(self.workspace) != 6 or any(self.workspace[2 * i] >= self.workspace[2 * i + 1]
+                                                               for i in range(3))):
+            raise ValueError(f"FlexLoGConfig.workspace must be [x_min, x_max, y_min, y_max, z_min, z_max] with "
+                             f"min < max, got {self.workspace}")
         for name in ("max_regions", "batch_size", "max_grasps", "max_candidates", "collision_stride"):
             if getattr(self, name) < 1:
                 raise ValueError(f"FlexLoGConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -112,6 +128,11 @@ class FlexLoG:
         max_centres = None if isinstance(guidance, Uniform) else cfg.max_regions
         centres = select_centres(guidance, depth, intrinsics, heatmap_model=self.heatmap_model,
                                  max_centres=max_centres, seed=seed, rgb=rgb)
+        if cfg.workspace and X_WC is not None and len(centres.points_C):
+            inside = np.flatnonzero(_in_workspace(centres.points_C, X_WC, cfg.workspace))
+            centres = dataclasses.replace(centres, points_C=centres.points_C[inside], pixels=centres.pixels[inside])
+            if len(inside) == 0:
+                centres = dataclasses.replace(centres, reason="no region centre inside the workspace")
         lap("guidance")
         frame = "W" if X_WC is not None else "C"
         self.last = Detection(reason=centres.reason, guidance_heatmap=getattr(centres, "heatmap", None),
@@ -146,19 +167,27 @@ class FlexLoG:
             grasps = grasps.take(np.nonzero(on_target)[0])
             if len(grasps) == 0:
                 self.last.reason = "no grasp on the target"
+        if cfg.workspace and X_WC is not None and len(grasps):
+            grasps = grasps.take(np.flatnonzero(_in_workspace(grasps.t, X_WC, cfg.workspace)))
         if len(grasps) > cfg.max_candidates:
             grasps = grasps.take(np.argsort(-grasps.score, kind="stable")[:cfg.max_candidates])
         if cfg.collision_filter and len(grasps):
-            sub = (pixels[:, 0] % cfg.collision_stride == 0) & (pixels[:, 1] % cfg.collision_stride == 0)
+            stride = (pixels[:, 0] % cfg.collision_stride == 0) & (pixels[:, 1] % cfg.collision_stride == 0)
             # Only points that some gripper can reach: the box around the grasp centres grown by the gripper's
             # extent (an exact superset, and most of the cloud is table far from the grasps).
             reach = _gripper_reach(self.gripper, grasps)
             lo, hi = grasps.t.min(axis=0) - reach, grasps.t.max(axis=0) + reach
-            sub &= np.all((points_C >= lo) & (points_C <= hi), axis=1)
-            check = check_grasps(points_C[sub], grasps, self.gripper, min_between=1)
-            grasps = grasps.take(np.nonzero(~check.collides)[0])
+            near = points_C[stride & np.all((points_C >= lo) & (points_C <= hi), axis=1)]
+            if cfg.support_plane:
+                plane = fit_support_plane(points_C[stride], cfg.plane_threshold, rng=np.random.default_rng(seed))
+                if plane is not None:
+                    normal, point = plane
+                    grasps = grasps.take(np.nonzero(~collides_with_plane(grasps, point, normal, self.gripper))[0])
+                    near = near[np.abs((near - point) @ normal) >= cfg.plane_threshold]
+            check = check_grasps(near, grasps, self.gripper, min_between=cfg.min_between)
+            grasps = grasps.take(np.nonzero(~check.collides & ~check.empty)[0])
             if len(grasps) == 0 and not self.last.reason:
-                self.last.reason = "every predicted grasp collides with the observed points"
+                self.last.reason = "every predicted grasp collides with the observed points or holds nothing"
         lap("collision")
         if len(grasps):
             grasps = grasps.take(nms(grasps, cfg.nms_distance, np.deg2rad(cfg.nms_angle_deg)))
@@ -171,6 +200,13 @@ class FlexLoG:
         if X_WC is not None:
             grasps = grasps.transformed(np.asarray(X_WC, dtype=np.float64), "W")
         return grasps
+
+
+def _in_workspace(points_C: np.ndarray, X_WC: np.ndarray, box: list[float]) -> np.ndarray:
+    X = np.asarray(X_WC, dtype=np.float64)
+    p = np.asarray(points_C, dtype=np.float64) @ X[:3, :3].T + X[:3, 3]
+    lo, hi = np.asarray(box[0::2]), np.asarray(box[1::2])
+    return np.all((p >= lo) & (p <= hi), axis=1)
 
 
 def _gripper_reach(gripper: GripperModel, grasps: GraspSet) -> float:

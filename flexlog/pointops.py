@@ -388,3 +388,38 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     else:  # a huge extent: the slower general path
         _, first = np.unique(np.stack(cols, 1), axis=0, return_index=True)
     return np.sort(first).astype(np.int64)
+
+
+def fit_support_plane(points: np.ndarray, threshold: float = 0.006, iterations: int = 100, min_share: float = 0.1,
+                      rng: np.random.Generator | None = None, max_sample: int = 8000):
+    """The dominant plane of a cloud (the table a camera looks at): (unit normal turned toward the camera at the
+    origin, a point on it), or None when no plane holds `min_share` of the points.
+
+    RANSAC: `iterations` planes through three random points of a sample of at most `max_sample` points, inliers
+    within `threshold` (m); the best is refitted twice by least squares on its inliers in the whole cloud.
+    Deterministic for a seeded `rng` (default: seed 0)."""
+    rng = rng if rng is not None else np.random.default_rng(0)
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(points) < 3:
+        return None
+    sample = points if len(points) <= max_sample else points[rng.choice(len(points), max_sample, replace=False)]
+    idx = rng.integers(0, len(sample), (iterations, 3))
+    a, b, c = sample[idx[:, 0]], sample[idx[:, 1]], sample[idx[:, 2]]
+    normals = np.cross(b - a, c - a)
+    length = np.linalg.norm(normals, axis=1)
+    ok = length > 1e-12
+    if not ok.any():
+        return None
+    normals, a = normals[ok] / length[ok, None], a[ok]
+    counts = (np.abs(sample @ normals.T - np.einsum("hj,hj->h", normals, a)) < threshold).sum(axis=0)
+    best = int(np.argmax(counts))
+    if counts[best] < min_share * len(sample):
+        return None
+    normal, point = normals[best], a[best]
+    for _ in range(2):  # least squares on the inliers
+        inliers = points[np.abs((points - point) @ normal) < threshold]
+        if len(inliers) < 3:
+            return None
+        point = inliers.mean(axis=0)
+        normal = np.linalg.svd(inliers - point, full_matrices=False)[2][2]
+    return (-normal if normal @ point > 0 else normal), point

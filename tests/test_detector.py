@@ -87,6 +87,7 @@ def test_heatmap_guidance_with_a_heatmap_network(detector):
     _, view, intrinsics = rendered_view()
     torch.manual_seed(1)
     with_heatmap = FlexLoG(detector.model, HeatmapNet(HeatmapConfig()))
+    with_heatmap.config.collision_filter = False  # an untrained model's grasps mostly hold nothing
     grasps = with_heatmap.detect(view.depth, intrinsics, Heatmap(k=16))
     assert 0 < with_heatmap.last.n_regions <= 16
     assert len(grasps) > 0 and np.all(np.diff(grasps.score) <= 0)

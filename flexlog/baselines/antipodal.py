@@ -78,6 +78,7 @@ from flexlog.geometry import DepthError, Intrinsics, check_depth, project, valid
 from flexlog.grasp import DEFAULT_HEIGHT, GraspSet, rotation_angle_between
 from flexlog.gripper import GripperModel, check_grasps, collides_with_plane, gripper_boxes
 from flexlog.guidance import GuidanceRequest, Heatmap, Uniform, select_centres
+from flexlog.pointops import fit_support_plane
 
 _SLAB_LINES = 5  # profile lines across the finger height
 _BULGE = 0.015  # m, how far the fingers' run may pass a contact (an object widening below the contacts)
@@ -443,31 +444,8 @@ def _to_table(points: np.ndarray, p0: np.ndarray, basis: np.ndarray) -> np.ndarr
 
 
 def _fit_plane(points: np.ndarray, cfg: AntipodalConfig, rng: np.random.Generator):
-    """The dominant plane of the points (module docstring, step 2): (unit normal toward the camera at the origin,
-    a point on it), or None when no plane holds `min_plane_share` of them."""
-    if len(points) < 3:
-        return None
-    sample = points if len(points) <= 8000 else points[rng.choice(len(points), 8000, replace=False)]
-    idx = rng.integers(0, len(sample), (cfg.plane_iterations, 3))
-    a, b, c = sample[idx[:, 0]], sample[idx[:, 1]], sample[idx[:, 2]]
-    normals = np.cross(b - a, c - a)
-    length = np.linalg.norm(normals, axis=1)
-    ok = length > 1e-12
-    if not ok.any():
-        return None
-    normals, a = normals[ok] / length[ok, None], a[ok]
-    counts = (np.abs(sample @ normals.T - np.einsum("hj,hj->h", normals, a)) < cfg.plane_threshold).sum(axis=0)
-    best = int(np.argmax(counts))
-    if counts[best] < cfg.min_plane_share * len(sample):
-        return None
-    normal, point = normals[best], a[best]
-    for _ in range(2):  # least squares on the inliers
-        inliers = points[np.abs((points - point) @ normal) < cfg.plane_threshold]
-        if len(inliers) < 3:
-            return None
-        point = inliers.mean(axis=0)
-        normal = np.linalg.svd(inliers - point, full_matrices=False)[2][2]
-    return (-normal if normal @ point > 0 else normal), point
+    """The dominant plane of the points (module docstring, step 2): `pointops.fit_support_plane`."""
+    return fit_support_plane(points, cfg.plane_threshold, cfg.plane_iterations, cfg.min_plane_share, rng)
 
 
 def _spread(uv: np.ndarray, spacing: float, count: int, rng: np.random.Generator) -> np.ndarray:

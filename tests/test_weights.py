@@ -1,0 +1,46 @@
+"""The shipped FlexLoG weights (flexlog/weights): they load, describe how they were made, and detect real grasps."""
+
+import numpy as np
+import torch
+
+from experiments.benchmark_detection import check_held_out, scene_objects
+from experiments.pipeline import station_workspace
+from flexlog.anchors import initial_anchors
+from flexlog.checkpoint import load_checkpoint
+from flexlog.detector import SHIPPED_HEATMAP, SHIPPED_LOG, FlexLoG
+from flexlog.evaluation import evaluate_scene, summarize
+from flexlog.guidance import Heatmap, Mask
+from flexlog.heatmap_net import predict_heatmap
+from tests.rendered import rendered_view
+
+
+def test_shipped_files_are_small_and_describe_their_training():
+    for path in (SHIPPED_LOG, SHIPPED_HEATMAP):
+        assert path.is_file() and path.stat().st_size < 8e6, path
+    extra = load_checkpoint(SHIPPED_LOG, "log").extra
+    data = extra["data"]
+    assert "split: seen" in data["datagen_config"] and data["regions"] > 100_000
+    assert extra["train_regions"] + extra["val_regions"] == data["regions"]
+    assert extra["anchor_updates"] >= 1 and "epochs" in extra["train_config"]
+    assert check_held_out(SHIPPED_LOG, range(1_000_000, 1_000_030)).startswith("none")
+
+
+def test_pretrained_detector_finds_good_grasps_on_a_rendered_scene():
+    torch.set_num_threads(2)
+    detector = FlexLoG.pretrained()
+    anchors = np.degrees(detector.model.anchors_gamma.numpy())
+    assert not np.allclose(anchors, np.degrees(initial_anchors(7)), atol=0.5)  # shifted during training
+    scenario, view, intrinsics = rendered_view()
+    detector.config.workspace = station_workspace(scenario)
+    grasps = detector.detect(view.depth, intrinsics, Heatmap(k=48), X_WC=view.X_WC, seed=0)
+    assert len(grasps) >= 10 and np.all(np.diff(grasps.score) <= 1e-9)
+    result = summarize([evaluate_scene(grasps, scene_objects(view))])
+    assert result["AP"] > 0.25, result  # an untrained network scores 0
+    # The heatmap network puts its mass on the objects rather than on the table.
+    heat = predict_heatmap(detector.heatmap_model, view.depth, intrinsics)
+    on_objects = np.isin(view.label, [o.label for o in view.objects])
+    assert heat[on_objects].mean() > 3 * heat[~on_objects].mean()
+    # Mask guidance keeps to the target.
+    target = view.visible_objects()[0]
+    target_grasps = detector.detect(view.depth, intrinsics, Mask(view.label == target.label), X_WC=view.X_WC)
+    assert len(target_grasps) >= 1
