@@ -54,13 +54,14 @@ class Tally:
     errors: list = field(default_factory=list)
 
 
-def make_detectors(log_checkpoint: Path | None, heatmap_checkpoint: Path | None, k_regions: int
-                   ) -> tuple[list[DetectorEntry], str]:
+def make_detectors(log_checkpoint: Path | None, heatmap_checkpoint: Path | None, k_regions: int,
+                   workspace: list[float] | None = None) -> tuple[list[DetectorEntry], str]:
     log = log_checkpoint if log_checkpoint is not None else SHIPPED_LOG
     heatmap = heatmap_checkpoint if heatmap_checkpoint is not None else SHIPPED_HEATMAP
     flexlog = FlexLoG.from_checkpoint(log, heatmap)
     weights = f"LoG weights {log}, heatmap weights {heatmap}"
     flexlog.config.max_regions = k_regions
+    flexlog.config.workspace = list(workspace or [])
     baseline = AntipodalDetector()
     entries = [DetectorEntry("FlexLoG-uniform", flexlog.detect, lambda: flexlog.last.timings, Uniform())]
     if flexlog.heatmap_model is not None:
@@ -99,7 +100,10 @@ def scene_objects(view: RenderedView) -> SceneObjects:
 def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: int, log_checkpoint: Path | None,
         heatmap_checkpoint: Path | None, k_regions: int) -> dict:
     torch.set_num_threads(2)
-    detectors, weights = make_detectors(log_checkpoint, heatmap_checkpoint, k_regions)
+    from experiments.pipeline import station_workspace
+
+    workspace = station_workspace(load_scenario("demo"))
+    detectors, weights = make_detectors(log_checkpoint, heatmap_checkpoint, k_regions, workspace)
     held_out = check_held_out(log_checkpoint or SHIPPED_LOG, range(seed_offset, seed_offset + scenes))
     tallies = {(d.name, s): Tally() for d in detectors for s in splits}
     for split in splits:

@@ -16,7 +16,6 @@ from flexlog.grasp import GraspSet, rotation_from_angles
 from flexlog.model import LoGConfig, LoGOutput, decode_theta
 
 
-
 @dataclass
 class DecodeConfig:
     top_anchors: int = 10

@@ -48,7 +48,7 @@ class FlexLoGConfig:
     # ~25k); 20 x max_grasps leaves NMS plenty to choose from.
     max_candidates: int = 2000
     collision_filter: bool = True
-    collision_stride: int = 1  # use every n-th pixel's point (rows and columns) for the collision check
+    collision_stride: int = 2  # use every n-th pixel's point (rows and columns) for the collision check (2: 4x faster)
     # The support plane (the table): the dominant plane of the observed cloud (RANSAC). Grasps whose gripper
     # boxes reach below it are dropped (the cloud cannot show the table hidden under an object), and its points
     # do not count as something between the fingers.

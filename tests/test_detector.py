@@ -16,7 +16,10 @@ COARSE = Uniform(grid_px=40)  # ~200 regions: the full 12 px grid is a benchmark
 @pytest.fixture(scope="module")
 def detector():
     torch.manual_seed(0)
-    return FlexLoG(LocalGraspModel(LoGConfig()), config=FlexLoGConfig())
+    # The exact point check of every pixel, without the support plane and content checks (an untrained model's
+    # grasps mostly hold nothing; test_weights covers those checks with the shipped weights).
+    return FlexLoG(LocalGraspModel(LoGConfig()), config=FlexLoGConfig(collision_stride=1, support_plane=False,
+                                                                       min_between=1))
 
 
 def test_uniform_detection_is_ranked_collision_free_and_deterministic(detector):
@@ -103,7 +106,7 @@ def test_detector_loads_from_checkpoints(detector, tmp_path):
     _, view, intrinsics = rendered_view()
     save_log(tmp_path / "log.pt", detector.model)
     save_heatmap(tmp_path / "heatmap.pt", HeatmapNet(HeatmapConfig()))
-    loaded = FlexLoG.from_checkpoint(tmp_path / "log.pt", tmp_path / "heatmap.pt")
+    loaded = FlexLoG.from_checkpoint(tmp_path / "log.pt", tmp_path / "heatmap.pt", config=detector.config)
     np.testing.assert_array_equal(loaded.detect(view.depth, intrinsics, COARSE).to_rows(),
                                   detector.detect(view.depth, intrinsics, COARSE).to_rows())
     with pytest.raises(CheckpointError, match="missing.pt"):

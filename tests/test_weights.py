@@ -9,6 +9,7 @@ from flexlog.anchors import initial_anchors
 from flexlog.checkpoint import load_checkpoint
 from flexlog.detector import SHIPPED_HEATMAP, SHIPPED_LOG, FlexLoG
 from flexlog.evaluation import evaluate_scene, summarize
+from flexlog.gripper import collides_with_plane
 from flexlog.guidance import Heatmap, Mask
 from flexlog.heatmap_net import predict_heatmap
 from tests.rendered import rendered_view
@@ -36,6 +37,9 @@ def test_pretrained_detector_finds_good_grasps_on_a_rendered_scene():
     assert len(grasps) >= 10 and np.all(np.diff(grasps.score) <= 1e-9)
     result = summarize([evaluate_scene(grasps, scene_objects(view))])
     assert result["AP"] > 0.25, result  # an untrained network scores 0
+    # Support plane and content: no gripper reaches below the table (z = 0), every grasp holds observed points.
+    assert not collides_with_plane(grasps, [0, 0, 0], [0, 0, 1], clearance=-0.003).any()
+    assert np.all((grasps.t[:, 0] >= 0.15) & (grasps.t[:, 1] >= detector.config.workspace[2]))
     # The heatmap network puts its mass on the objects rather than on the table.
     heat = predict_heatmap(detector.heatmap_model, view.depth, intrinsics)
     on_objects = np.isin(view.label, [o.label for o in view.objects])
