@@ -2,6 +2,7 @@
 the first camera view of a scene with its chosen grasps drawn."""
 
 import json
+import re
 from collections import Counter
 from pathlib import Path
 
@@ -47,6 +48,11 @@ def _fraction(a: int, b: int) -> str:
     return f"{a}/{b} ({100 * a / b:.1f} %)" if b else "0/0"
 
 
+def reason_kind(reason: str) -> str:
+    """A failure reason without its tallies ("... sweeps the gripper through observed points x3" -> "... points")."""
+    return re.sub(r" x\d+", "", reason).strip()
+
+
 def summarize(records: list[dict], settings: list[str], detectors: list[str]) -> dict:
     """Per detector and setting (and 'total'): attempts, successes, scenes, cleared, failure reasons, timings."""
     attempts = [r for r in records if r.get("type") == "attempt"]
@@ -70,7 +76,8 @@ def summarize(records: list[dict], settings: list[str], detectors: list[str]) ->
                 "objects": sum(r["objects"] for r in ok), "in_bin": sum(r.get("in_bin", 0) for r in ok),
                 "off_table": sum(r.get("off_table", 0) for r in ok),
                 "attempts_with_robot_contacts": sum(bool(r.get("robot_contacts")) for r in a),
-                "failure_reasons": dict(Counter(r["reason"] for r in a if r["outcome"] != "success").most_common()),
+                "failure_reasons": dict(Counter(reason_kind(r["reason"]) for r in a
+                                                if r["outcome"] != "success").most_common()),
                 "median_detection_s": median("detection_s"), "median_planning_s": median("planning_s"),
                 "median_execution_s": median("execution_s"), "median_scene_wall_s": median("wall_s", ok),
             }
