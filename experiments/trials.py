@@ -175,12 +175,18 @@ def scene_jobs(config: TrialsConfig) -> list[SceneJob]:
 
 
 def scenario_for(config: TrialsConfig, job: SceneJob):
-    from station.scenario import load_scenario
+    """The station Scenario of one scene: the `demo` scenario with the job's seed, objects and clutter mode."""
+    from station.scenario import load_scenario, validate
 
+    base = load_scenario("demo")
+    objects = (dataclasses.replace(base.objects, mesh_dir=config.mesh_dir, count=job.n_objects, names=[])
+               if config.mesh_dir else
+               dataclasses.replace(base.objects, split=config.split, count=job.n_objects, names=[]))
     mode = "arranged" if job.setting == "arranged" else "cluttered"
-    objects = (f"{{mesh_dir: '{config.mesh_dir}', count: {job.n_objects}}}" if config.mesh_dir
-               else f"{{split: {config.split}, count: {job.n_objects}}}")
-    return load_scenario("demo", text=f"seed: {job.seed}\nobjects: {objects}\nclutter: {{mode: {mode}}}")
+    scenario = dataclasses.replace(base, seed=job.seed, objects=objects,
+                                   clutter=dataclasses.replace(base.clutter, mode=mode))
+    validate(scenario)
+    return scenario
 
 
 # ---------------------------------------------------------------------------------------------------- judging

@@ -155,6 +155,20 @@ class AnchorShifter:
         self.updates += 1
         self._clear()
 
+    def state(self) -> dict:
+        """What a resumed training needs: the number of updates and the pending (gamma, beta) labels (M, 2)."""
+        pending = (np.column_stack([np.concatenate(self._gamma), np.concatenate(self._beta)]) if self._pending
+                   else np.zeros((0, 2)))
+        return {"updates": self.updates, "pending": pending}
+
+    def load_state(self, state: dict) -> None:
+        """Restores `state()` (the anchors themselves live in the model's buffers)."""
+        self.updates = int(state["updates"])
+        pending = np.asarray(state["pending"], dtype=np.float64).reshape(-1, 2)
+        self._gamma, self._beta, self._pending = [pending[:, 0]], [pending[:, 1]], len(pending)
+        if not self._pending:
+            self._clear()
+
     def _clear(self) -> None:
         self._gamma, self._beta, self._pending = [], [], 0
 

@@ -75,6 +75,13 @@ def save_checkpoint(path: str | Path, kind: str, config: dict, state_dict: Mappi
         "extra": _plain(dict(extra or {}), "extra"),
         "torch_version": str(torch.__version__),
     }
+    return atomic_torch_save(path, payload)
+
+
+def atomic_torch_save(path: str | Path, payload) -> Path:
+    """`torch.save` to a temporary file renamed into place (an interrupted write leaves the old file intact);
+    creates missing parent folders."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:

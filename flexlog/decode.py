@@ -21,8 +21,9 @@ class DecodeConfig:
     top_anchors: int = 10
     max_gamma: float = np.pi / 3
     min_score: float = 0.0
-    # Decoded grasps get a finger depth of 1 cm and 1 cm more width than predicted: on held-out station scenes this
-    # gave about 1.9x the GraspNet AP of 2 cm / +0 (fewer fingers in unseen geometry); see README "Detection".
+    # Decoded grasps get a finger depth of 1 cm and 1 cm more width than predicted: on 4 station benchmark scenes
+    # (with the support-plane check) this gave 41.9 GraspNet AP against 24.8 for 2 cm / +0 (fewer fingers in
+    # unseen geometry); see README "Grasp detection".
     depth: float = 0.01
     max_width: float = 0.085  # the 2F-85's stroke
     min_width: float = 0.005

@@ -32,7 +32,7 @@ import torch
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
 from flexlog.anchors import AnchorShifter, anchor_targets
-from flexlog.checkpoint import save_log
+from flexlog.checkpoint import atomic_torch_save, save_log
 from flexlog.heatmap_net import HeatmapConfig, HeatmapNet, heatmap_loss, save_heatmap
 from flexlog.loss import LOSS_TERMS, LoGLoss, LoGTargets, LossWeights
 from flexlog.model import LocalGraspModel, LoGConfig
@@ -220,15 +220,6 @@ def _lr_factor(step: int, total: int, warmup: int, final_ratio: float) -> float:
     return final_ratio + (1.0 - final_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
-def _save_state(path: Path, state: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        torch.save(state, tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def _load_state(path: Path) -> dict | None:
     if not path.exists():
         return None
@@ -338,19 +329,14 @@ def train_log(config: TrainConfig, data: TrainingData, out: Path, show_progress:
         model.load_state_dict(state["model"])
         optimiser.load_state_dict(state["optimiser"])
         epoch, step_in_epoch, step, history = state["epoch"], state["step_in_epoch"], state["step"], state["history"]
-        shifter.updates = state["shifter_updates"]
-        if len(state["shifter_pending"]):
-            shifter._gamma, shifter._beta = [state["shifter_pending"][:, 0]], [state["shifter_pending"][:, 1]]
-            shifter._pending = len(state["shifter_pending"])
+        shifter.load_state(state["shifter"])
         torch.set_rng_state(state["torch_rng"])
         print(f"resuming LoG training at epoch {epoch}, step {step_in_epoch}/{steps_per_epoch}")
 
     def snapshot():
-        pending = (np.column_stack([np.concatenate(shifter._gamma), np.concatenate(shifter._beta)])
-                   if shifter.pending else np.zeros((0, 2)))
-        _save_state(state_path, {"model": model.state_dict(), "optimiser": optimiser.state_dict(), "epoch": epoch,
+        atomic_torch_save(state_path, {"model": model.state_dict(), "optimiser": optimiser.state_dict(), "epoch": epoch,
                                  "step_in_epoch": step_in_epoch, "step": step, "history": history,
-                                 "shifter_updates": shifter.updates, "shifter_pending": pending,
+                                 "shifter": shifter.state(),
                                  "torch_rng": torch.get_rng_state()})
 
     model.train()
@@ -488,7 +474,7 @@ def train_heatmap(config: TrainConfig, data: TrainingData, out: Path, show_progr
             history.append({"split": "val", "epoch_float": epoch + 1.0, **metrics})
             bar.set_postfix(val=f"{metrics['loss']['heatmap']:.3f}", peak=f"{metrics['peak_on_target']:.2f}")
         epoch += 1
-        _save_state(state_path, {"model": model.state_dict(), "optimiser": optimiser.state_dict(), "epoch": epoch,
+        atomic_torch_save(state_path, {"model": model.state_dict(), "optimiser": optimiser.state_dict(), "epoch": epoch,
                                  "step": step, "history": history, "torch_rng": torch.get_rng_state()})
         plot_history(history, out / "loss_heatmap.png", "heatmap loss")
         (out / "history_heatmap.json").write_text(json.dumps(history, indent=1))
