@@ -20,7 +20,7 @@ import torch
 from flexlog.checkpoint import load_log
 from flexlog.decode import DecodeConfig, decode
 from flexlog.geometry import Intrinsics, check_depth, depth_to_points, project
-from flexlog.grasp import GraspSet, nms
+from flexlog.grasp import GraspSet, nms, nms_checked
 from flexlog.gripper import GripperModel, check_grasps, collides_with_plane
 from flexlog.guidance import GuidanceRequest, Heatmap, Uniform, select_centres
 from flexlog.heatmap_net import HeatmapNet, load_heatmap
@@ -49,6 +49,10 @@ class FlexLoGConfig:
     max_candidates: int = 2000
     collision_filter: bool = True
     collision_stride: int = 2  # use every n-th pixel's point (rows and columns) for the collision check (2: 4x faster)
+    check_block: int = 64  # grasps point-checked at once, in score order, inside the NMS walk
+    # Grasps whose approach turns more than this from the camera's ray to their centre are dropped: their fingers
+    # and palm would go where the camera cannot see (180: keep all).
+    max_approach_deg: float = 180.0
     # The support plane (the table): the dominant plane of the observed cloud (RANSAC). Grasps whose gripper
     # boxes reach below it are dropped (the cloud cannot show the table hidden under an object), and its points
     # do not count as something between the fingers.
@@ -65,7 +69,9 @@ class FlexLoGConfig:
                                                                for i in range(3))):
             raise ValueError(f"FlexLoGConfig.workspace must be [x_min, x_max, y_min, y_max, z_min, z_max] with "
                              f"min < max, got {self.workspace}")
-        for name in ("max_regions", "batch_size", "max_grasps", "max_candidates", "collision_stride"):
+        if not 0.0 < self.max_approach_deg <= 180.0:
+            raise ValueError(f"FlexLoGConfig.max_approach_deg must be in (0, 180], got {self.max_approach_deg}")
+        for name in ("max_regions", "batch_size", "max_grasps", "max_candidates", "collision_stride", "check_block"):
             if getattr(self, name) < 1:
                 raise ValueError(f"FlexLoGConfig.{name} must be >= 1, got {getattr(self, name)}")
 
@@ -169,30 +175,24 @@ class FlexLoG:
                 self.last.reason = "no grasp on the target"
         if cfg.workspace and X_WC is not None and len(grasps):
             grasps = grasps.take(np.flatnonzero(_in_workspace(grasps.t, X_WC, cfg.workspace)))
+        if cfg.max_approach_deg < 180.0 and len(grasps):
+            ray = grasps.t / np.linalg.norm(grasps.t, axis=1, keepdims=True)
+            facing = np.einsum("ki,ki->k", grasps.approach, ray) >= np.cos(np.deg2rad(cfg.max_approach_deg))
+            grasps = grasps.take(np.flatnonzero(facing))
         if len(grasps) > cfg.max_candidates:
             grasps = grasps.take(np.argsort(-grasps.score, kind="stable")[:cfg.max_candidates])
         if cfg.collision_filter and len(grasps):
-            stride = (pixels[:, 0] % cfg.collision_stride == 0) & (pixels[:, 1] % cfg.collision_stride == 0)
-            # Only points that some gripper can reach: the box around the grasp centres grown by the gripper's
-            # extent (an exact superset, and most of the cloud is table far from the grasps).
-            reach = _gripper_reach(self.gripper, grasps)
-            lo, hi = grasps.t.min(axis=0) - reach, grasps.t.max(axis=0) + reach
-            near = points_C[stride & np.all((points_C >= lo) & (points_C <= hi), axis=1)]
-            if cfg.support_plane:
-                plane = fit_support_plane(points_C[stride], cfg.plane_threshold, rng=np.random.default_rng(seed))
-                if plane is not None:
-                    normal, point = plane
-                    grasps = grasps.take(np.nonzero(~collides_with_plane(grasps, point, normal, self.gripper))[0])
-                    near = near[np.abs((near - point) @ normal) >= cfg.plane_threshold]
-            check = check_grasps(near, grasps, self.gripper, min_between=cfg.min_between)
-            grasps = grasps.take(np.nonzero(~check.collides & ~check.empty)[0])
+            grasps, check_seconds = self._collision_free_nms(grasps, points_C, pixels, seed)
             if len(grasps) == 0 and not self.last.reason:
                 self.last.reason = "every predicted grasp collides with the observed points or holds nothing"
-        lap("collision")
-        if len(grasps):
-            grasps = grasps.take(nms(grasps, cfg.nms_distance, np.deg2rad(cfg.nms_angle_deg)))
-            grasps = grasps.take(np.arange(min(cfg.max_grasps, len(grasps))))
-        lap("nms")
+            lap("nms")
+            timings["collision"], timings["nms"] = check_seconds, timings["nms"] - check_seconds
+        else:
+            lap("collision")
+            if len(grasps):
+                grasps = grasps.take(nms(grasps, cfg.nms_distance, np.deg2rad(cfg.nms_angle_deg)))
+                grasps = grasps.take(np.arange(min(cfg.max_grasps, len(grasps))))
+            lap("nms")
         if isinstance(guidance, (Uniform, Heatmap)):
             cell = guidance.grid_px if isinstance(guidance, Uniform) else guidance.cell_px
             self.last.heatmap = _splice_heatmap(output, centres.pixels[regions.index[kept]], intrinsics, cell)
@@ -200,6 +200,44 @@ class FlexLoG:
         if X_WC is not None:
             grasps = grasps.transformed(np.asarray(X_WC, dtype=np.float64), "W")
         return grasps
+
+    def _collision_free_nms(self, grasps: GraspSet, points_C: np.ndarray, pixels: np.ndarray,
+                            seed: int) -> tuple[GraspSet, float]:
+        """NMS over the grasps that clear the support plane and the observed points and hold something, the best
+        `max_grasps`; the point check runs lazily in score order (`nms_checked`), `check_block` grasps at a time.
+        Returns the grasps and the seconds spent checking."""
+        cfg = self.config
+        tic = time.perf_counter()
+        stride = (pixels[:, 0] % cfg.collision_stride == 0) & (pixels[:, 1] % cfg.collision_stride == 0)
+        # Only points that some gripper can reach: the box around the grasp centres grown by the gripper's
+        # extent (an exact superset, and most of the cloud is table far from the grasps).
+        reach = _gripper_reach(self.gripper, grasps)
+        lo, hi = grasps.t.min(axis=0) - reach, grasps.t.max(axis=0) + reach
+        near = points_C[stride & np.all((points_C >= lo) & (points_C <= hi), axis=1)]
+        if cfg.support_plane:
+            plane = fit_support_plane(points_C[stride], cfg.plane_threshold, rng=np.random.default_rng(seed))
+            if plane is not None:
+                normal, point = plane
+                grasps = grasps.take(np.nonzero(~collides_with_plane(grasps, point, normal, self.gripper))[0])
+                near = near[np.abs((near - point) @ normal) >= cfg.plane_threshold]
+        free = np.zeros(len(grasps), dtype=bool)
+        checked = np.zeros(len(grasps), dtype=bool)
+        seconds = time.perf_counter() - tic
+
+        def keep(sorted_grasps: GraspSet, j: int) -> bool:
+            nonlocal seconds
+            if not checked[j]:
+                start = time.perf_counter()
+                block = np.arange(j, min(j + cfg.check_block, len(sorted_grasps)))
+                block = block[~checked[block]]
+                check = check_grasps(near, sorted_grasps.take(block), self.gripper, min_between=cfg.min_between)
+                free[block] = ~check.collides & ~check.empty
+                checked[block] = True
+                seconds += time.perf_counter() - start
+            return bool(free[j])
+
+        kept = nms_checked(grasps, cfg.nms_distance, np.deg2rad(cfg.nms_angle_deg), cfg.max_grasps, keep)
+        return kept, seconds
 
 
 def _in_workspace(points_C: np.ndarray, X_WC: np.ndarray, box: list[float]) -> np.ndarray:

@@ -240,3 +240,28 @@ def nms(grasps: GraspSet, distance: float = 0.03, angle: float = np.deg2rad(30.0
         similar = rotation_angle_between(R[candidates], R[i][None]) < angle
         alive[candidates[similar]] = False
     return np.asarray(keep, dtype=np.int64)
+
+
+def nms_checked(grasps: GraspSet, distance: float, angle: float, k: int, keep_fn) -> GraspSet:
+    """The first k grasps of `nms` applied to the grasps that pass `keep_fn(grasps, index) -> bool` (an expensive
+    check such as a collision test), sorted by score, computed without running `keep_fn` on every grasp.
+
+    Greedy NMS walks the grasps by descending score and keeps each one that no kept grasp suppresses (centres
+    closer than `distance` and rotations, gripper symmetry included, closer than `angle`). A grasp that a kept one
+    suppresses is never needed, so `keep_fn` runs only on the grasps still alive at their turn (`grasps` is the
+    score-sorted set it is called with); one that fails it is dropped and suppresses nothing, exactly as if it had
+    been filtered out first."""
+    grasps = grasps.sorted()
+    alive = np.ones(len(grasps), dtype=bool)
+    kept: list[int] = []
+    for j in range(len(grasps)):
+        if len(kept) >= k:
+            break
+        if not alive[j] or not keep_fn(grasps, j):
+            continue
+        kept.append(j)
+        rest = np.flatnonzero(alive[j + 1:]) + j + 1
+        near = rest[np.linalg.norm(grasps.t[rest] - grasps.t[j], axis=1) < distance]
+        if len(near):
+            alive[near[rotation_angle_between(grasps.R[near], grasps.R[j][None]) < angle]] = False
+    return grasps.take(np.asarray(kept, dtype=np.int64))

@@ -52,11 +52,14 @@ class LoGTraining:
     """model: the network; loss: term weights; epochs, batch_size; lr: AdamW peak learning rate (linear warm-up over
     warmup_steps, then cosine decay to lr * final_lr_ratio); weight_decay; grad_clip: max gradient norm (0 = none);
     shift_epochs: epochs during which the anchors move; shift_update_every: labels per Lloyd step;
-    max_train_regions: use at most this many training regions (0 = all; a seeded subset)."""
+    max_train_regions: use at most this many training regions (0 = all; a seeded subset);
+    mirror, rotate_steps: augmentation (`augment_regions`): each training region is mirrored left-right with
+    probability 1/2 and turned about its viewing axis by k theta bins (30 deg), k uniform in [-rotate_steps,
+    rotate_steps]; the labels move with the points, so the targets stay exact."""
 
     model: LoGConfig = field(default_factory=LoGConfig)
     loss: LossWeights = field(default_factory=LossWeights)
-    epochs: int = 5
+    epochs: int = 7
     batch_size: int = 64
     lr: float = 1e-3
     final_lr_ratio: float = 0.02
@@ -66,6 +69,9 @@ class LoGTraining:
     shift_epochs: int = 2
     shift_update_every: int = 300_000
     max_train_regions: int = 0
+    mirror: bool = True
+    rotate_steps: int = 1
+
 
     def validate(self) -> None:
         self.model.validate()
@@ -78,6 +84,7 @@ class LoGTraining:
                f"{self.shift_epochs}")
         _check(self.shift_update_every >= 1 and self.max_train_regions >= 0,
                "log.shift_update_every must be >= 1 and log.max_train_regions >= 0")
+        _check(0 <= self.rotate_steps <= 6, f"log.rotate_steps must be in [0, 6], got {self.rotate_steps}")
 
 
 @dataclass
@@ -175,20 +182,27 @@ class TrainingData:
                 "scenes": int(len(np.unique(a["scene"]))),
                 "regions_with_labels": int((a["theta_bin"] >= 0).sum()), "datagen_config": self.config_text}
 
-    def region_batch(self, idx: np.ndarray, anchors_gamma: torch.Tensor, anchors_beta: torch.Tensor):
-        """(points (B, N, 3) float32, LoGTargets with anchor targets for the given anchors, shift angles (M, 2))."""
+    def region_batch(self, idx: np.ndarray, anchors_gamma: torch.Tensor, anchors_beta: torch.Tensor,
+                     mirror: np.ndarray | None = None, turns: np.ndarray | None = None):
+        """(points (B, N, 3) float32, LoGTargets with anchor targets for the given anchors, shift angles (M, 2)).
+        mirror (B,) bool, turns (B,) int: augmentation of the sorted batch (`augment_regions`)."""
         a = self.arrays
         idx = np.sort(idx)  # contiguous reads
-        label_R = torch.from_numpy(a["label_R"][idx].astype(np.float32))
-        soft, offset, mask = anchor_targets(label_R, torch.from_numpy(a["label_offset"][idx].astype(np.float32)),
+        batch = {k: a[k][idx] for k in ("points_L", "theta_bin", "theta_residual", "width_log", "label_R",
+                                         "label_offset", "label_theta", "shift_angles")}
+        batch = {k: v.astype(np.float32) if v.dtype == np.float16 else v for k, v in batch.items()}
+        if mirror is not None or turns is not None:
+            batch = augment_regions(batch, mirror, turns)
+        soft, offset, mask = anchor_targets(torch.from_numpy(batch["label_R"]), torch.from_numpy(batch["label_offset"]),
                                             torch.from_numpy(a["label_count"][idx]),
-                                            torch.from_numpy(a["label_theta"][idx].astype(np.float32)),
+                                            torch.from_numpy(batch["label_theta"].astype(np.float32)),
                                             anchors_gamma, anchors_beta)
-        targets = LoGTargets(torch.from_numpy(a["theta_bin"][idx]), torch.from_numpy(a["theta_residual"][idx]),
-                             torch.from_numpy(a["width_log"][idx]), soft, offset, mask)
-        shift = a["shift_angles"][idx].reshape(-1, 2).astype(np.float64)
+        targets = LoGTargets(torch.from_numpy(batch["theta_bin"]),
+                             torch.from_numpy(batch["theta_residual"].astype(np.float32)),
+                             torch.from_numpy(batch["width_log"]), soft, offset, mask)
+        shift = batch["shift_angles"].reshape(-1, 2).astype(np.float64)
         shift = shift[np.all(np.isfinite(shift), axis=1)]
-        return torch.from_numpy(a["points_L"][idx].astype(np.float32)), targets, shift
+        return torch.from_numpy(np.ascontiguousarray(batch["points_L"])), targets, shift
 
     def view_batch(self, idx: np.ndarray, flip: np.ndarray | None = None):
         """(x (B, C, H, W), target (B, 1, h, w), valid (B, 1, h, w)) float32 tensors; flip: (B,) bool, mirror
@@ -205,6 +219,53 @@ class TrainingData:
 
 
 # --------------------------------------------------------------------------------------------------- helpers
+
+
+def augment_regions(batch: dict, mirror: np.ndarray | None, turns: np.ndarray | None) -> dict:
+    """The regions of `batch` (TrainingData.region_batch's arrays, float32) mirrored and turned in their frame L,
+    labels with them, so every target stays exact (grasp angles as in flexlog.grasp: R = R0(theta) Rz(gamma)
+    Ry(beta); theta bins of pi / 6).
+
+    - mirror (B,) bool: x_L -> -x_L (left-right in the image; L's y axis keeps the table's side). A grasp R becomes
+      M R D with M = diag(-1, 1, 1), D = diag(1, -1, 1) (the jaws swap, so it stays a rotation), which is
+      (-theta, -gamma, beta): theta bin b -> 5 - b, residual r -> -r, the per-bin widths reversed, gamma negated.
+    - turns (B,) int k: a rotation Rz(k pi / 6) about L's z (the viewing ray), applied after the mirror. Rz(phi)
+      R0(theta) = R0(theta - phi), so theta -> theta - k pi / 6: bin b -> (b - k) mod 6 (the wrap by pi is the
+      gripper's symmetry), same residual, widths rolled; gamma and beta unchanged.
+    Regions without labels (theta_bin -1) keep -1."""
+    out = {k: np.array(v, copy=True) for k, v in batch.items()}
+    bins = out["width_log"].shape[1]
+    step = math.pi / bins
+    valid = out["theta_bin"] >= 0
+    if mirror is not None and np.any(mirror):
+        m = np.asarray(mirror, dtype=bool)
+        out["points_L"][m, :, 0] *= -1
+        out["label_offset"][m, :, 0] *= -1
+        R = out["label_R"][m]
+        R[:, :, 0, :] *= -1  # M R
+        R[:, :, :, 1] *= -1  # ... D
+        out["label_R"][m] = R
+        mv = m & valid
+        out["theta_bin"][mv] = bins - 1 - out["theta_bin"][mv]
+        out["theta_residual"][mv] = -out["theta_residual"][mv]
+        out["width_log"][m] = out["width_log"][m][:, ::-1]
+        out["label_theta"][m] = -out["label_theta"][m]
+        out["shift_angles"][m, :, 0] = -out["shift_angles"][m, :, 0]
+    if turns is not None and np.any(turns):
+        k = np.asarray(turns, dtype=np.int64)
+        phi = k * step
+        c, s = np.cos(phi).astype(np.float32), np.sin(phi).astype(np.float32)
+        Rz = np.zeros((len(k), 3, 3), np.float32)
+        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -s, s, c, 1.0
+        out["points_L"] = np.einsum("bij,bnj->bni", Rz, out["points_L"])
+        out["label_offset"] = np.einsum("bij,bnj->bni", Rz, out["label_offset"])
+        out["label_R"] = np.einsum("bij,bnjk->bnik", Rz, out["label_R"])
+        out["theta_bin"][valid] = np.mod(out["theta_bin"][valid] - k[valid], bins)
+        rows = np.arange(bins)[None, :] + k[:, None]
+        out["width_log"] = np.take_along_axis(out["width_log"], np.mod(rows, bins), axis=1)
+    theta = out["label_theta"] - (0.0 if turns is None else np.asarray(turns) * step)
+    out["label_theta"] = (np.mod(theta + math.pi / 2, math.pi) - math.pi / 2).astype(np.float32)
+    return out
 
 
 def _batches(indices: np.ndarray, batch_size: int, rng: np.random.Generator, drop_last: bool = True):
@@ -349,7 +410,12 @@ def train_log(config: TrainConfig, data: TrainingData, out: Path, show_progress:
         for b in range(step_in_epoch, len(batches)):
             for group in optimiser.param_groups:
                 group["lr"] = cfg.lr * _lr_factor(step, total, cfg.warmup_steps, cfg.final_lr_ratio)
-            points, targets, shift = data.region_batch(batches[b], model.anchors_gamma, model.anchors_beta)
+            aug = np.random.default_rng([config.seed, 7, epoch, b])
+            n = len(batches[b])
+            mirror = aug.random(n) < 0.5 if cfg.mirror else None
+            turns = aug.integers(-cfg.rotate_steps, cfg.rotate_steps + 1, n) if cfg.rotate_steps else None
+            points, targets, shift = data.region_batch(batches[b], model.anchors_gamma, model.anchors_beta,
+                                                       mirror, turns)
             output = model(points, targets.theta_bin)
             loss, parts = loss_fn(output, targets)
             if not torch.isfinite(loss):

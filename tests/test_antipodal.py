@@ -8,10 +8,9 @@ from rendered import rendered_view
 from scipy.spatial import cKDTree
 
 from flexlog.baselines import AntipodalConfig, AntipodalDetector
-from flexlog.baselines.antipodal import _top_after_nms
 from flexlog.evaluation import SceneObjects, evaluate_scene, scene_point_cloud
 from flexlog.geometry import DepthError, Intrinsics, depth_to_points, project
-from flexlog.grasp import GraspSet, nms, rotation_from_angles
+from flexlog.grasp import GraspSet, nms, nms_checked, rotation_from_angles
 from flexlog.gripper import GripperModel, check_grasps
 from flexlog.guidance import Box, Click, GuidanceError, Heatmap, Mask, Uniform
 
@@ -136,7 +135,7 @@ def test_lazy_collision_check_matches_filter_then_nms():
 
     for k in (1, 5, 100, 1000):
         checked.clear()
-        got = _top_after_nms(grasps, 0.03, np.deg2rad(30.0), k, keep_fn)
+        got = nms_checked(grasps, 0.03, np.deg2rad(30.0), k, keep_fn)
         filtered = grasps.take(np.flatnonzero(passes))
         expected = filtered.take(nms(filtered, 0.03, np.deg2rad(30.0))[:k])
         np.testing.assert_array_equal(got.region_id, expected.region_id)

@@ -111,3 +111,25 @@ def test_detector_loads_from_checkpoints(detector, tmp_path):
                                   detector.detect(view.depth, intrinsics, COARSE).to_rows())
     with pytest.raises(CheckpointError, match="missing.pt"):
         FlexLoG.from_checkpoint(tmp_path / "missing.pt")
+
+
+def test_lazy_collision_check_equals_checking_every_grasp_first(detector):
+    """The point check inside the NMS walk (a block at a time) keeps exactly what filtering every candidate first
+    and then running NMS keeps; the approach limit drops grasps that turn away from the camera."""
+    import dataclasses
+
+    _, view, intrinsics = rendered_view()
+    box = Box((200, 120, 640, 400))
+    results = []
+    for block in (1, 7, 100_000):
+        d = FlexLoG(detector.model, config=dataclasses.replace(detector.config, check_block=block))
+        results.append(d.detect(view.depth, intrinsics, box).to_rows())
+    assert len(results[0]) > 0
+    for rows in results[1:]:
+        np.testing.assert_array_equal(rows, results[0])
+    d = FlexLoG(detector.model, config=dataclasses.replace(detector.config, max_approach_deg=40.0))
+    grasps = d.detect(view.depth, intrinsics, box)
+    ray = grasps.t / np.linalg.norm(grasps.t, axis=1, keepdims=True)
+    assert np.all(np.einsum("ki,ki->k", grasps.approach, ray) >= np.cos(np.deg2rad(40.0)) - 1e-9)
+    with pytest.raises(ValueError, match="max_approach_deg"):
+        FlexLoGConfig(max_approach_deg=0.0)

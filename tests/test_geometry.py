@@ -18,6 +18,9 @@ def test_depth_to_points_round_trips_through_projection():
     np.testing.assert_allclose(points[:, 2], depth[pixels[:, 1], pixels[:, 0]])
     # The principal point back-projects onto the optical axis.
     np.testing.assert_allclose(backproject(31.5, 23.5, 1.0, INTR), [0, 0, 1])
+    # The float32 fast path agrees with the float64 back-projection.
+    exact = backproject(pixels[:, 0], pixels[:, 1], points[:, 2], INTR)
+    np.testing.assert_allclose(points, exact, rtol=0, atol=1e-6)
 
 
 def test_bad_depth_is_a_clear_error():

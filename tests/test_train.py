@@ -93,6 +93,7 @@ def test_validation_split_by_scene(data):
 def test_loss_decreases_on_the_training_set(data, tmp_path):
     config = train.load_config(text=TINY + "")
     config.log.epochs, config.log.shift_epochs, config.log.lr = 8, 0, 3e-3
+    config.log.mirror, config.log.rotate_steps = False, 0  # fitting the training set itself, unaugmented
     d = train.TrainingData(data)
     path = train.train_log(config, d, tmp_path, show_progress=False)
     model, _ = load_log(path)
@@ -147,3 +148,52 @@ def test_bad_inputs(tmp_path, data):
     with pytest.raises(ValueError, match="different training config"):
         train.run(train.load_config(text=TINY.replace("epochs: 2, batch_size: 2", "epochs: 3, batch_size: 2")),
                   data, tmp_path / "run", what="heatmap", show_progress=False)
+
+
+@pytest.mark.parametrize("mirror,turn", [(True, 0), (False, 1), (False, -1), (True, 1), (True, -2), (False, 6)])
+def test_augmentation_matches_targets_of_the_transformed_region(mirror, turn):
+    """Mirroring / turning a region in its frame L equals labelling the transformed region from scratch: the
+    region_targets of a frame R_CL M Rz^T (M = diag(-1, 1, 1)) with the labels' jaws swapped when mirrored."""
+    from flexlog.anchors import anchor_targets
+    from flexlog.data.regional import region_targets
+
+    view, labels = _scene(3)
+    anchors = torch.as_tensor(initial_anchors(7))  # symmetric, as the targets' anchors
+    centres = labels.t[::4] + 0.002
+    frames = local_frames(centres)
+    regions = SimpleNamespace(centres_C=centres, R_CL=frames)
+    t, sets = region_targets(regions, labels, anchors.numpy(), anchors.numpy(), with_label_sets=True)
+    assert (t.theta_bin >= 0).sum() >= 10
+    batch = {"points_L": np.random.default_rng(0).normal(size=(len(centres), 5, 3)).astype(np.float32),
+             "theta_bin": t.theta_bin, "theta_residual": t.theta_residual, "width_log": t.width_log,
+             "label_R": sets.R_LG, "label_offset": sets.offset, "label_theta": sets.theta,
+             "shift_angles": sets.shift_angles}
+    n = len(centres)
+    out = train.augment_regions(batch, np.full(n, mirror), np.full(n, turn))
+
+    M = np.diag([-1.0, 1.0, 1.0]) if mirror else np.eye(3)
+    phi = turn * np.pi / 6
+    Rz = np.array([[np.cos(phi), -np.sin(phi), 0], [np.sin(phi), np.cos(phi), 0], [0, 0, 1]])
+    D = np.diag([1.0, -1.0, 1.0]) if mirror else np.eye(3)
+    moved = GraspSet(labels.R @ D, labels.t, labels.width, labels.depth, score=labels.score)
+    expected, expected_sets = region_targets(SimpleNamespace(centres_C=centres, R_CL=frames @ M @ Rz.T), moved,
+                                             anchors.numpy(), anchors.numpy(), with_label_sets=True)
+    np.testing.assert_allclose(out["points_L"], np.einsum("ij,bnj->bni", Rz @ M, batch["points_L"]), atol=1e-5)
+    near_edge = np.abs(np.abs(expected.theta_residual) - 0.5) < 1e-4  # a bin edge: either side is right
+    ok = ~near_edge
+    np.testing.assert_array_equal(out["theta_bin"][ok], expected.theta_bin[ok])
+    np.testing.assert_allclose(out["theta_residual"][ok], expected.theta_residual[ok], atol=1e-4)
+    np.testing.assert_allclose(np.nan_to_num(out["width_log"][ok], nan=9), np.nan_to_num(expected.width_log[ok],
+                               nan=9), atol=1e-5)
+    soft, offset, mask = anchor_targets(torch.from_numpy(out["label_R"].astype(np.float32)),
+                                        torch.from_numpy(out["label_offset"].astype(np.float32)),
+                                        torch.from_numpy(sets.count), torch.from_numpy(out["label_theta"]),
+                                        anchors, anchors)
+    np.testing.assert_allclose(soft.numpy()[ok], expected.anchor_soft[ok], atol=1e-4)
+    np.testing.assert_array_equal(mask.numpy()[ok], expected.offset_mask[ok])
+    sel = expected.offset_mask & ok[:, None]
+    np.testing.assert_allclose(offset.numpy()[sel], expected.offset[sel], atol=1e-4)
+    # |gamma| of the shifter's label sample (the sign flips with theta's wrap by pi); the same sample either way
+    g_out = np.sort(np.abs(np.nan_to_num(out["shift_angles"][..., 0], nan=9)), axis=1)
+    g_exp = np.sort(np.abs(np.nan_to_num(expected_sets.shift_angles[..., 0], nan=9)), axis=1)
+    np.testing.assert_allclose(g_out[ok], g_exp[ok], atol=1e-4)

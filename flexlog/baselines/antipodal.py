@@ -75,7 +75,7 @@ import numpy as np
 from scipy import ndimage
 
 from flexlog.geometry import DepthError, Intrinsics, check_depth, project, valid_depth_mask
-from flexlog.grasp import DEFAULT_HEIGHT, GraspSet, rotation_angle_between
+from flexlog.grasp import DEFAULT_HEIGHT, GraspSet, nms_checked, rotation_angle_between
 from flexlog.gripper import GripperModel, check_grasps, collides_with_plane, gripper_boxes
 from flexlog.guidance import GuidanceRequest, Heatmap, Uniform, select_centres
 from flexlog.pointops import fit_support_plane
@@ -285,7 +285,7 @@ class AntipodalDetector:
             check_time += time.perf_counter() - tic
             return free
 
-        grasps = _top_after_nms(grasps, cfg.nms_distance, cfg.nms_angle, int(max_grasps), collision_free)
+        grasps = nms_checked(grasps, cfg.nms_distance, cfg.nms_angle, int(max_grasps), collision_free)
         lap("nms")
         timings["collision"] += check_time
         timings["nms"] -= check_time
@@ -661,30 +661,6 @@ def _in_mask(points_C: np.ndarray, intrinsics: Intrinsics, mask: np.ndarray) -> 
     hit[ok] = mask[uv[ok, 1], uv[ok, 0]]
     inside[np.flatnonzero(front)] = hit
     return inside
-
-
-def _top_after_nms(grasps: GraspSet, distance: float, angle: float, k: int, keep_fn) -> GraspSet:
-    """The first k grasps of `flexlog.grasp.nms` applied to the grasps that pass `keep_fn(grasps, index) -> bool`,
-    sorted by score, computed without running `keep_fn` (the exact collision check) on every grasp.
-
-    Greedy NMS walks the grasps by descending score and keeps each one that no kept grasp suppresses (centres
-    closer than `distance` and rotations, gripper symmetry included, closer than `angle`). A grasp that a kept one
-    suppresses is never needed, so `keep_fn` runs only on the grasps still alive at their turn; one that fails it
-    is dropped and suppresses nothing, exactly as if it had been filtered out first."""
-    grasps = grasps.sorted()
-    alive = np.ones(len(grasps), dtype=bool)
-    kept: list[int] = []
-    for j in range(len(grasps)):
-        if len(kept) >= k:
-            break
-        if not alive[j] or not keep_fn(grasps, j):
-            continue
-        kept.append(j)
-        rest = np.flatnonzero(alive[j + 1:]) + j + 1
-        near = rest[np.linalg.norm(grasps.t[rest] - grasps.t[j], axis=1) < distance]
-        if len(near):
-            alive[near[rotation_angle_between(grasps.R[near], grasps.R[j][None]) < angle]] = False
-    return grasps.take(np.asarray(kept, dtype=np.int64))
 
 
 class _ObservedPoints:

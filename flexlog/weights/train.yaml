@@ -5,7 +5,7 @@ val_every: 10
 threads: 2
 checkpoint_every: 500
 log:
-  epochs: 5
+  epochs: 7
   batch_size: 64
   lr: 0.001
   final_lr_ratio: 0.02
@@ -14,6 +14,8 @@ log:
   grad_clip: 10.0
   shift_epochs: 2
   shift_update_every: 300000
+  mirror: true
+  rotate_steps: 1
 heatmap:
   epochs: 12
   batch_size: 16
