@@ -18,16 +18,18 @@ from flexlog.model import LoGConfig, LoGOutput, decode_theta
 
 @dataclass
 class DecodeConfig:
-    top_anchors: int = 10
+    top_anchors: int = 20
     max_gamma: float = np.pi / 3
     min_score: float = 0.0
-    # Decoded grasps get a finger depth of 1 cm and 1 cm more width than predicted: on 4 station benchmark scenes
-    # (with the support-plane check) this gave 41.9 GraspNet AP against 24.8 for 2 cm / +0 (fewer fingers in
-    # unseen geometry); see README "Grasp detection".
+    # Decoded grasps get a finger depth of 1 cm and 2 cm more width than predicted, from the 20 best anchors of
+    # each region. Chosen on 16 tuning scenes (8 seen, 8 novel; seeds 2000000-2000007, apart from the benchmark's
+    # and the training data's) with the shipped weights: GraspNet AP 53.8 / 34.2 against 47.5 / 29.8 for the 10
+    # best anchors and +1 cm (2 cm depth: far lower; 1.5 cm: +0.9 seen, -7.8 novel; +3 cm or 30 anchors: no
+    # better). See README "Grasp detection".
     depth: float = 0.01
     max_width: float = 0.085  # the 2F-85's stroke
     min_width: float = 0.005
-    width_margin: float = 0.01  # m added to every predicted width (more clearance for the fingers)
+    width_margin: float = 0.02  # m added to every predicted width (more clearance for the fingers)
 
 
 def decode(output: LoGOutput, centres_C: np.ndarray, R_CL: np.ndarray, region_ids: np.ndarray,

@@ -209,13 +209,15 @@ class FlexLoG:
         cfg = self.config
         tic = time.perf_counter()
         stride = (pixels[:, 0] % cfg.collision_stride == 0) & (pixels[:, 1] % cfg.collision_stride == 0)
+        sparse = points_C[stride]
         # Only points that some gripper can reach: the box around the grasp centres grown by the gripper's
         # extent (an exact superset, and most of the cloud is table far from the grasps).
         reach = _gripper_reach(self.gripper, grasps)
         lo, hi = grasps.t.min(axis=0) - reach, grasps.t.max(axis=0) + reach
-        near = points_C[stride & np.all((points_C >= lo) & (points_C <= hi), axis=1)]
+        near = sparse[np.all((sparse >= lo) & (sparse <= hi), axis=1)]
         if cfg.support_plane:
-            plane = fit_support_plane(points_C[stride], cfg.plane_threshold, rng=np.random.default_rng(seed))
+            # The plane from every other point of the sparse cloud (a table holds tens of thousands of them).
+            plane = fit_support_plane(sparse[::2], cfg.plane_threshold, rng=np.random.default_rng(seed))
             if plane is not None:
                 normal, point = plane
                 grasps = grasps.take(np.nonzero(~collides_with_plane(grasps, point, normal, self.gripper))[0])
