@@ -22,7 +22,7 @@ from pydrake.trajectories import PiecewisePolynomial
 
 from flexlog.geometry import Intrinsics
 from flexlog.grasp import GraspSet
-from flexlog.gripper import check_grasps
+from flexlog.gripper import check_grasps, collides_with_plane
 from planning.collision import CollisionConfig, PlanningScene, obstacle_boxes, points_from_depth
 from planning.ik import X_G_FLIP, solve_grasp, solve_tool_pose
 from planning.ompl_planner import PlannerConfig, plan
@@ -40,6 +40,13 @@ class PickConfig:
     max_candidates: int = 20  # ranked grasps tried per attempt
     pregrasp_distance: float = 0.08  # m back along the approach
     lift_height: float = 0.15  # m straight up after closing
+    # Observed points less than this above the table top (z = 0) are the table: the approach and lift sweeps
+    # check the gripper boxes against the table plane instead of against them (depth noise puts table points a
+    # few mm above z = 0, right where the fingertips of a low grasp go). The detector's support-plane threshold.
+    table_band: float = 0.006
+    # A sweep pose collides when its gripper boxes hold at least this many observed points: one or two are a
+    # graze of an edge or depth noise (flying pixels), which the detector's check at every 2nd pixel also lets by.
+    sweep_min_points: int = 3
     drop_height: float = 0.30  # m above the bin floor for the tool
     close_width: float = 0.0  # commanded opening when closing
     grip_force: float = 40.0  # N per jaw
@@ -53,6 +60,20 @@ class PickConfig:
     collision: CollisionConfig = field(default_factory=CollisionConfig)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     timing: TimingConfig = field(default_factory=TimingConfig)
+
+    def __post_init__(self):
+        def check(ok: bool, message: str) -> None:
+            if not ok:
+                raise ValueError(f"PickConfig.{message}")
+
+        check(self.max_candidates >= 1 and self.max_attempts >= 1 and self.sweep_min_points >= 1,
+              "max_candidates, max_attempts and sweep_min_points must be >= 1")
+        check(0.0 <= self.table_band <= 0.05, f"table_band must be in [0, 0.05] m, got {self.table_band}")
+        check(gripper_model.FORCE_MIN <= self.grip_force <= gripper_model.FORCE_MAX,
+              f"grip_force must be in [{gripper_model.FORCE_MIN}, {gripper_model.FORCE_MAX}] N, got {self.grip_force}")
+        check(0.0 <= self.close_width < self.empty_width < self.open_width <= gripper_model.STROKE,
+              "widths must satisfy 0 <= close_width < empty_width < open_width <= the stroke")
+        check(self.pregrasp_distance >= 0.0 and self.lift_height >= 0.0, "pregrasp_distance and lift_height must be >= 0")
 
 
 @dataclass
@@ -97,13 +118,16 @@ def first_valid_configuration(X_WG: np.ndarray, depth: float, q_ref: np.ndarray,
 
 
 def _sweep_collides(grasps_W: GraspSet, i: int, points_W: np.ndarray, direction: np.ndarray, distance: float,
-                    step: float = 0.01) -> bool:
-    """Whether the gripper boxes of grasp i, moved from the grasp along `direction` up to `distance`, hit any
-    observed point (points between the jaws are the target, not a collision)."""
+                    min_points: int = 1, step: float = 0.01) -> bool:
+    """Whether the gripper boxes of grasp i, moved from the grasp along `direction` up to `distance`, hold at
+    least `min_points` observed points at some step (points between the jaws are the target, not a collision) or
+    reach below the table top."""
     offsets = np.arange(0.0, distance + 1e-9, step)
     sweep = grasps_W.take(np.full(len(offsets), i))
     sweep.t = sweep.t + offsets[:, None] * direction
-    return bool(check_grasps(points_W, sweep, min_between=0).collides.any())
+    if collides_with_plane(sweep, np.zeros(3), np.array([0.0, 0.0, 1.0])).any():
+        return True
+    return bool((check_grasps(points_W, sweep, min_between=0).n_colliding >= min_points).any())
 
 
 def select_and_plan(grasps_W: GraspSet, q_now: np.ndarray, scene: PlanningScene, points_W: np.ndarray,
@@ -119,6 +143,8 @@ def select_and_plan(grasps_W: GraspSet, q_now: np.ndarray, scene: PlanningScene,
         failures[reason] = failures.get(reason, 0) + 1
 
     n = min(config.max_candidates, len(grasps_W))
+    points_W = np.asarray(points_W, dtype=float).reshape(-1, 3)
+    above_table = points_W[points_W[:, 2] >= config.table_band]
     for i in range(n):
         X_WG = grasps_W.X[i]
         depth = float(grasps_W.depth[i])
@@ -138,8 +164,9 @@ def select_and_plan(grasps_W: GraspSet, q_now: np.ndarray, scene: PlanningScene,
         if np.max(np.abs(ik_grasp.q - q_pre)) > 1.0 or np.max(np.abs(ik_lift.q - ik_grasp.q)) > 1.0:
             fail("grasp or lift needs another arm configuration")
             continue
-        if _sweep_collides(grasps_W, i, points_W, -approach, config.pregrasp_distance) or _sweep_collides(
-                grasps_W, i, points_W, np.array([0.0, 0.0, 1.0]), config.lift_height):
+        if _sweep_collides(grasps_W, i, above_table, -approach, config.pregrasp_distance,
+                           config.sweep_min_points) or _sweep_collides(
+                grasps_W, i, above_table, np.array([0.0, 0.0, 1.0]), config.lift_height, config.sweep_min_points):
             fail("approach or lift sweeps the gripper through observed points")
             continue
         result = plan(q_now, [q_pre], scene.is_valid, scene.edge_valid, ur5e.Q_LOWER, ur5e.Q_UPPER,

@@ -62,7 +62,8 @@ FINGER_SIZE = (0.024, 0.010, 0.060)  # outer finger link boxes, outside the pads
 # Contact (Drake proximity properties in the SDF).
 PAD_FRICTION = 1.0  # mu_static = mu_dynamic on the pads
 BODY_FRICTION = 0.5  # housing, coupling and finger links
-PAD_STIFFNESS = 1.0e5  # N/m, point contact stiffness of the pads
+PAD_STIFFNESS = 1.0e5  # N/m, point contact stiffness of the pads (used when a scenario picks point contact)
+PAD_HYDROELASTIC_MODULUS = 2.0e6  # Pa: the pads are compliant hydroelastic (rubber-like), objects rigid
 PAD_DISSIPATION = 5.0  # s/m, Hunt-Crossley dissipation of the pads (SAP uses a relaxation time instead)
 
 R_TG = np.array([

@@ -2,7 +2,8 @@
 
 Each object is its own model instance named after its slot in the scene (`obj00`, `obj01`, ...): visual and
 perception geometry from the watertight mesh, collision geometry from the convex pieces (Drake's point contact
-treats every `Convex` exactly), mass and inertia from the mesh. Perception labels follow Drake's default: every
+treats every `Convex` exactly; they are also rigid hydroelastic, so the station's compliant gripper pads touch them
+along a contact patch), mass and inertia from the mesh. Perception labels follow Drake's default: every
 geometry renders with its body's index as label (`int(body.index())`), so `camera0.label_image` tells objects,
 robot links and the table apart; pixels showing nothing read `RenderLabel.kEmpty`.
 """
@@ -11,6 +12,7 @@ import numpy as np
 import trimesh
 from pydrake.common import MemoryFile
 from pydrake.geometry import (
+    AddRigidHydroelasticProperties,
     Convex,
     GeometryInstance,
     IllustrationProperties,
@@ -76,6 +78,7 @@ def add_object(plant: MultibodyPlant, model: ObjectModel, index: int) -> RigidBo
         proximity.AddProperty("material", "coulomb_friction", CoulombFriction(model.friction, model.friction))
         proximity.AddProperty("material", "point_contact_stiffness", POINT_CONTACT_STIFFNESS)
         proximity.AddProperty("material", "hunt_crossley_dissipation", HUNT_CROSSLEY_DISSIPATION)
+        AddRigidHydroelasticProperties(proximity)
         shape = Convex(_in_memory(model.obj_text_of_piece(i), f"{hint}_piece{i}.obj"))
         plant.RegisterCollisionGeometry(body, X_BG, shape, f"collision{i}", proximity)
     return body

@@ -342,6 +342,8 @@ def test_pad_contact_properties(station):
             gripper_model.PAD_STIFFNESS)
         assert props.GetProperty("material", "hunt_crossley_dissipation") == pytest.approx(
             gripper_model.PAD_DISSIPATION)
+        assert props.GetProperty("hydroelastic", "hydroelastic_modulus") == pytest.approx(
+            gripper_model.PAD_HYDROELASTIC_MODULUS)
 
 
 def test_coupler_moves_both_fingers_together():

@@ -66,6 +66,48 @@ def test_selection_reports_why_nothing_was_picked():
     assert scene.is_valid(ok.plan.q_pre)
 
 
+def test_sweep_takes_noisy_table_points_as_the_table_and_lets_a_graze_by():
+    from flexlog.grasp import GraspSet
+    from planning.collision import PlanningScene
+    from planning.pick import select_and_plan
+
+    scenario = load_scenario("empty")
+    scene = PlanningScene.build(scenario, np.zeros((0, 3)), 0.02)
+    q_home = np.asarray(scenario.robot.q0)
+    R = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]])  # approach -z, jaw along world x
+    depth, width = 0.02, 0.04
+
+    def grasp(fingertip_z: float) -> GraspSet:
+        return GraspSet(R[None], [[0.5, 0.0, fingertip_z + depth]], [width], [depth], score=[0.9], frame="W")
+
+    # The table as a noisy depth camera sees it: points up to 5 mm above z = 0 under the fingers.
+    rng = np.random.default_rng(0)
+    table = np.column_stack([rng.uniform(0.4, 0.6, 4000), rng.uniform(-0.1, 0.1, 4000), rng.uniform(0, 0.005, 4000)])
+    low = grasp(0.003)  # fingertips 3 mm above the table top
+    assert select_and_plan(low, q_home, scene, table, PickConfig()).plan is not None
+    strict = select_and_plan(low, q_home, scene, table, PickConfig(table_band=0.0))
+    assert strict.plan is None and "sweeps the gripper through observed points x1" in strict.reason
+    # Fingertips 2 mm into the table: the boxes reach below the table plane, whatever the points say.
+    below = select_and_plan(grasp(-0.002), q_home, scene, np.zeros((0, 3)), PickConfig())
+    assert below.plan is None and "sweeps the gripper through observed points x1" in below.reason
+    # Points inside a finger (the finger's centre line, 1 cm above the fingertip): one is a graze, three collide.
+    finger = np.array([0.5 + width / 2 + 0.005, 0.0, 0.05])
+    graze = select_and_plan(grasp(0.04), q_home, scene, finger[None], PickConfig())
+    assert graze.plan is not None, graze.reason
+    three = finger + np.array([[0, 0, 0], [0, 0.002, 0], [0, -0.002, 0]])
+    hit = select_and_plan(grasp(0.04), q_home, scene, three, PickConfig())
+    assert hit.plan is None and "sweeps the gripper through observed points x1" in hit.reason
+
+
+def test_bad_pick_config_names_the_field():
+    with pytest.raises(ValueError, match="PickConfig.table_band"):
+        PickConfig(table_band=-0.01)
+    with pytest.raises(ValueError, match="PickConfig.grip_force"):
+        PickConfig(grip_force=500.0)
+    with pytest.raises(ValueError, match="sweep_min_points"):
+        PickConfig(sweep_min_points=0)
+
+
 def test_planner_goes_around_an_observed_obstacle_in_the_planning_scene():
     from planning.collision import PlanningScene
     from planning.ik import solve_tool_pose

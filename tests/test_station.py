@@ -112,6 +112,13 @@ def test_gripper_holds_a_box_while_the_arm_lifts_20_cm(tmp_path):
     q_now = station.GetOutputPort("ur5e.state_estimated").Eval(station_context)[:6]
     assert np.max(np.abs(q_now - q_lift)) < 0.01  # the arm tracked its command while carrying the load
     assert p_WT[2] > 0.3
+    # Each pad touches the cube along a hydroelastic patch (compliant pad, rigid object), not at a point.
+    contacts = station.GetOutputPort("contact_results").Eval(station_context)
+    patches = [contacts.hydroelastic_contact_info(i) for i in range(contacts.num_hydroelastic_contacts())]
+    assert len(patches) == 2
+    assert all(info.contact_surface().num_faces() > 1 for info in patches)
+    squeeze = sorted(abs(info.F_Ac_W().translational()[1]) for info in patches)
+    assert squeeze[0] > 20.0  # about the 40 N grip force per jaw, along the jaw axis
 
 
 def _fixed_station_context(station):
