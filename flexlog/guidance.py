@@ -90,7 +90,9 @@ class Click:
 
     pixels: tuple[tuple[int, int], ...]
     radius_px: int = 24
-    per_click: int = 8
+    # 16 centres per click: on 5 cluttered scenes of 8 novel objects, a click on each visible object's deepest pixel
+    # left 3 of 40 objects without a grasp at 8 centres and none at 16 (and gave more grasps to choose from).
+    per_click: int = 16
 
     def __post_init__(self):
         try:
