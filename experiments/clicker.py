@@ -1,7 +1,9 @@
 """The scripted user of the Click-and-Grasp setting: a Drake block that clicks a pixel on one visible object.
 
 Before each attempt, once the arm is back at home (so it hides nothing), the user picks one of the objects it can
-see in the camera's label image (at least `min_pixels` pixels, seeded draw) and clicks its "graspable part": the
+see in the camera's label image (at least `min_pixels` pixels, seeded draw) that is still to be picked (with
+`clickable`, a test of the object's world position, e.g. "on the table": an object already in the bin is visible
+but nobody asks for it again) and clicks its "graspable part": the
 pixel of that object's visible mask farthest from the mask's border (the arg-max of the distance transform), the
 point a person aims at. The click is the detector's guidance (`Click`). The user is part of the experiment, not of
 the robot: it reads the label image (ground truth) only to play the person; the robot still sees only the click.
@@ -10,6 +12,7 @@ the robot: it reads the label image (ground truth) only to play the person; the 
   @input_port{label_image} (ImageLabel16I of the camera),
   @input_port{attempts} (abstract list[AttemptReport] of the controller),
   @input_port{ur5e.state} (12),
+  @input_port{body_poses} (abstract list of RigidTransform by body index; only with `clickable`),
   @output_port{guidance} (abstract Click)}
 """
 
@@ -19,6 +22,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 from pydrake.systems.sensors import ImageLabel16I
 
@@ -42,8 +46,9 @@ def graspable_pixel(mask: np.ndarray) -> tuple[int, int]:
 
 class ScriptedClicker(LeafSystem):
     def __init__(self, width: int, height: int, object_labels: list[int], q_home, seed: int = 0,
-                 min_pixels: int = 200, home_tolerance: float = 0.02, period: float = 0.05):
+                 min_pixels: int = 200, home_tolerance: float = 0.02, period: float = 0.05, clickable=None):
         super().__init__()
+        self._clickable = clickable
         self._labels = [int(v) for v in object_labels]
         self._q_home = np.asarray(q_home, dtype=float)
         self._seed = int(seed)
@@ -53,6 +58,8 @@ class ScriptedClicker(LeafSystem):
                                                          AbstractValue.Make(ImageLabel16I(width, height)))
         self._attempts_port = self.DeclareAbstractInputPort("attempts", AbstractValue.Make([]))
         self._arm_port = self.DeclareVectorInputPort("ur5e.state", 12)
+        self._poses_port = (self.DeclareAbstractInputPort("body_poses", AbstractValue.Make([RigidTransform()]))
+                            if clickable is not None else None)
         self._state = self.DeclareAbstractState(AbstractValue.Make(ClickState()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._Update)
         self.DeclareAbstractOutputPort("guidance", lambda: AbstractValue.Make(Click((0, 0))), self._CalcGuidance,
@@ -75,6 +82,9 @@ class ScriptedClicker(LeafSystem):
             return  # wait until the arm is home and hides nothing
         label_image = np.asarray(self._label_port.Eval(context).data)[:, :, 0]
         visible = [lab for lab in self._labels if np.count_nonzero(label_image == lab) >= self._min_pixels]
+        if self._clickable is not None:
+            poses = self._poses_port.Eval(context)
+            visible = [lab for lab in visible if self._clickable(np.asarray(poses[lab].translation()))]
         rng = np.random.default_rng([self._seed, attempt, 5151])
         if visible:
             label = visible[int(rng.integers(len(visible)))]

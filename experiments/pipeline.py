@@ -92,8 +92,9 @@ def build_pipeline(config: PipelineConfig, meshcat: Meshcat | None = None, scene
     """The whole pick-and-place system as one diagram (no free input ports).
 
     Guidance: a constant `guidance` request, or `guidance_system`, a block with an output port "guidance" whose
-    input ports, any of "label_image", "attempts" and "ur5e.state", are wired to the camera's label image, the
-    controller's attempt reports and the arm state (e.g. `experiments.clicker.ScriptedClicker`)."""
+    input ports, any of "label_image", "attempts", "ur5e.state" and "body_poses", are wired to the camera's label
+    image, the controller's attempt reports, the arm state and the simulator's body poses (for a scripted user,
+    e.g. `experiments.clicker.ScriptedClicker`; the robot's own blocks never see them)."""
     scenario = config.scenario
     builder = DiagramBuilder()
     station, station_parts = make_station_with_parts(scenario, meshcat=meshcat, scene=scene)
@@ -110,7 +111,8 @@ def build_pipeline(config: PipelineConfig, meshcat: Meshcat | None = None, scene
         source = builder.AddNamedSystem("guidance", guidance_system)
         sources = {"label_image": station.GetOutputPort(f"{cam}.label_image"),
                    "attempts": controller.GetOutputPort("attempts"),
-                   "ur5e.state": station.GetOutputPort("ur5e.state_estimated")}
+                   "ur5e.state": station.GetOutputPort("ur5e.state_estimated"),
+                   "body_poses": station.GetOutputPort("body_poses")}
         for i in range(source.num_input_ports()):
             port = source.get_input_port(i)
             if port.get_name() not in sources:

@@ -286,7 +286,8 @@ def _simulate(config, job, scene_dir: Path, base: dict, records: list, emit, use
     clicker = None
     if job.setting == "click":
         cam = scenario.camera
-        clicker = ScriptedClicker(cam.width, cam.height, object_labels=[], q_home=scenario.robot.q0, seed=job.seed)
+        clicker = ScriptedClicker(cam.width, cam.height, object_labels=[], q_home=scenario.robot.q0, seed=job.seed,
+                                  clickable=lambda p_W: classify(p_W) == "table")
     diagram, parts = build_pipeline(pipeline_config, meshcat=meshcat, scene=scene, guidance_system=clicker)
     station_parts = parts.station_parts
     plant = station_parts.plant
@@ -568,12 +569,18 @@ def main(argv=None) -> int:
     parser.add_argument("--no_replay", action="store_true", help="skip Meshcat and the replays")
     parser.add_argument("--workers", type=int, default=1, help="local processes, one Meshcat each")
     parser.add_argument("--ray_address", help="run the scenes on this Ray cluster (optional extra: ray)")
-    parser.add_argument("--resume", action="store_true", help="continue the run in --out")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the run in --out (alone: with the config stored there)")
     parser.add_argument("--overwrite", action="store_true", help="replace an earlier run in --out")
     parser.add_argument("--no_progress", action="store_true")
     args = parser.parse_args(argv)
+    config_file = args.config_file
+    given = [args.config_file, args.config_text, args.settings, args.scenes, args.objects, args.split, args.mesh_dir,
+             args.detectors, args.guidance, args.log_checkpoint, args.heatmap_checkpoint, args.planner, args.seed]
+    if args.resume and all(v is None for v in given) and not args.no_replay:
+        config_file = str(args.out / "config.yaml")  # `--resume` alone continues the run with its own config
     try:
-        config = load_config(args.config_file, args.config_text, settings=args.settings, scenes=args.scenes,
+        config = load_config(config_file, args.config_text, settings=args.settings, scenes=args.scenes,
                              objects=list(args.objects) if args.objects else None, split=args.split,
                              mesh_dir=args.mesh_dir, detectors=args.detectors, guidance=args.guidance,
                              log_checkpoint=args.log_checkpoint, heatmap_checkpoint=args.heatmap_checkpoint,

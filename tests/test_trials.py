@@ -76,7 +76,8 @@ def test_resume_after_interrupt_gives_the_same_results(tmp_path, monkeypatch, se
     assert sum(r["type"] == "scene" for r in partial) == 1
     with pytest.raises(TrialsConfigError, match="--resume"):
         trials.run(config, tmp_path / "cut", show_progress=False)
-    trials.run(config, tmp_path / "cut", resume=True, show_progress=False)
+    # `--resume` alone continues with the config stored in the run folder.
+    assert trials.main(["--out", str(tmp_path / "cut"), "--resume", "--no_progress"]) == 0
     assert _strip(trials.read_results(tmp_path / "cut" / "results.jsonl")) == _strip(full)
 
 
@@ -148,3 +149,42 @@ def test_summary_counts():
     row = summarize(recs, ["cluttered"], ["flexlog"])["flexlog"]["total"]
     assert (row["attempts"], row["successes"], row["cleared"], row["scenes"]) == (3, 2, 1, 1)
     assert row["failure_reasons"] == {"no grasp found": 1} and row["success_rate"] == pytest.approx(2 / 3)
+
+
+def test_scripted_user_clicks_only_objects_still_on_the_table():
+    from pydrake.math import RigidTransform
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.sensors import ImageLabel16I
+
+    from experiments.clicker import ScriptedClicker
+    from station.scenario import UR5E_HOME
+    from station.station import X_WBIN
+
+    W, H = 64, 48
+    image = ImageLabel16I(W, H)
+    labels = np.zeros((H, W), dtype=np.int16)
+    labels[5:25, 5:25] = 1  # object 1: in the bin, but in view
+    labels[20:40, 35:60] = 2  # object 2: on the table
+    np.asarray(image.mutable_data)[:, :, 0] = labels
+    poses = [RigidTransform(), RigidTransform(X_WBIN.translation() + [0, 0, 0.03]), RigidTransform([0.5, 0.1, 0.02])]
+    home_state = np.r_[UR5E_HOME, np.zeros(6)]
+    picks = {}
+    for clickable in (None, lambda p_W: trials.classify(p_W) == "table"):
+        chosen = set()
+        for seed in range(12):
+            clicker = ScriptedClicker(W, H, object_labels=[1, 2], q_home=UR5E_HOME, seed=seed, min_pixels=50,
+                                      clickable=clickable)
+            context = clicker.CreateDefaultContext()
+            clicker.GetInputPort("label_image").FixValue(context, image)
+            clicker.GetInputPort("attempts").FixValue(context, [])
+            clicker.GetInputPort("ur5e.state").FixValue(context, home_state)
+            if clickable is not None:
+                clicker.GetInputPort("body_poses").FixValue(context, poses)
+            Simulator(clicker, context).AdvanceTo(0.1)
+            state = clicker.state(context)
+            chosen.add(state.label)
+            u, v = state.pixel
+            assert labels[v, u] == state.label  # the click lies on the chosen object
+        picks[clickable is None] = chosen
+    assert picks[True] == {1, 2}  # without the test, the object in the bin is clicked too
+    assert picks[False] == {2}
