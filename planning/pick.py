@@ -73,7 +73,8 @@ class PickConfig:
               f"grip_force must be in [{gripper_model.FORCE_MIN}, {gripper_model.FORCE_MAX}] N, got {self.grip_force}")
         check(0.0 <= self.close_width < self.empty_width < self.open_width <= gripper_model.STROKE,
               "widths must satisfy 0 <= close_width < empty_width < open_width <= the stroke")
-        check(self.pregrasp_distance >= 0.0 and self.lift_height >= 0.0, "pregrasp_distance and lift_height must be >= 0")
+        check(self.pregrasp_distance >= 0.0 and self.lift_height >= 0.0,
+              "pregrasp_distance and lift_height must be >= 0")
 
 
 @dataclass

@@ -75,7 +75,7 @@ import numpy as np
 from scipy import ndimage
 
 from flexlog.geometry import DepthError, Intrinsics, check_depth, project, valid_depth_mask
-from flexlog.grasp import DEFAULT_HEIGHT, GraspSet, nms_checked, rotation_angle_between
+from flexlog.grasp import DEFAULT_HEIGHT, GraspSet, nms_checked
 from flexlog.gripper import GripperModel, check_grasps, collides_with_plane, gripper_boxes
 from flexlog.guidance import GuidanceRequest, Heatmap, Uniform, select_centres
 from flexlog.pointops import fit_support_plane
