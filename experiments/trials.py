@@ -574,17 +574,16 @@ def main(argv=None) -> int:
     parser.add_argument("--overwrite", action="store_true", help="replace an earlier run in --out")
     parser.add_argument("--no_progress", action="store_true")
     args = parser.parse_args(argv)
+    overrides = dict(settings=args.settings, scenes=args.scenes, objects=list(args.objects) if args.objects else None,
+                     split=args.split, mesh_dir=args.mesh_dir, detectors=args.detectors, guidance=args.guidance,
+                     log_checkpoint=args.log_checkpoint, heatmap_checkpoint=args.heatmap_checkpoint,
+                     planner=args.planner, seed=args.seed, replay=False if args.no_replay else None)
     config_file = args.config_file
-    given = [args.config_file, args.config_text, args.settings, args.scenes, args.objects, args.split, args.mesh_dir,
-             args.detectors, args.guidance, args.log_checkpoint, args.heatmap_checkpoint, args.planner, args.seed]
-    if args.resume and all(v is None for v in given) and not args.no_replay:
+    if args.resume and config_file is None and args.config_text is None and all(
+            v is None for v in overrides.values()):
         config_file = str(args.out / "config.yaml")  # `--resume` alone continues the run with its own config
     try:
-        config = load_config(config_file, args.config_text, settings=args.settings, scenes=args.scenes,
-                             objects=list(args.objects) if args.objects else None, split=args.split,
-                             mesh_dir=args.mesh_dir, detectors=args.detectors, guidance=args.guidance,
-                             log_checkpoint=args.log_checkpoint, heatmap_checkpoint=args.heatmap_checkpoint,
-                             planner=args.planner, seed=args.seed, replay=False if args.no_replay else None)
+        config = load_config(config_file, args.config_text, **overrides)
         summary = run(config, args.out, workers=args.workers, resume=args.resume, ray_address=args.ray_address,
                       show_progress=not args.no_progress, overwrite=args.overwrite)
     except TrialsConfigError as e:
