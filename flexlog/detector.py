@@ -21,7 +21,7 @@ from flexlog.checkpoint import load_log
 from flexlog.decode import DecodeConfig, decode
 from flexlog.geometry import Intrinsics, check_depth, depth_to_points, project
 from flexlog.grasp import GraspSet, nms, nms_checked
-from flexlog.gripper import GripperModel, check_grasps, collides_with_plane
+from flexlog.gripper import GripperModel, PointChecker, collides_with_plane
 from flexlog.guidance import GuidanceRequest, Heatmap, Uniform, select_centres
 from flexlog.heatmap_net import HeatmapNet, load_heatmap
 from flexlog.model import LocalGraspModel
@@ -208,7 +208,11 @@ class FlexLoG:
         Returns the grasps and the seconds spent checking."""
         cfg = self.config
         tic = time.perf_counter()
-        stride = (pixels[:, 0] % cfg.collision_stride == 0) & (pixels[:, 1] % cfg.collision_stride == 0)
+        s = cfg.collision_stride
+        if s & (s - 1) == 0:  # a power of two: a bit test (4x faster than %)
+            stride = ((pixels[:, 0] | pixels[:, 1]) & (s - 1)) == 0
+        else:
+            stride = (pixels[:, 0] % s == 0) & (pixels[:, 1] % s == 0)
         sparse = points_C[stride]
         # Only points that some gripper can reach: the box around the grasp centres grown by the gripper's
         # extent (an exact superset, and most of the cloud is table far from the grasps).
@@ -224,6 +228,7 @@ class FlexLoG:
                 near = near[np.abs((near - point) @ normal) >= cfg.plane_threshold]
         free = np.zeros(len(grasps), dtype=bool)
         checked = np.zeros(len(grasps), dtype=bool)
+        checker = PointChecker(near, self.gripper)
         seconds = time.perf_counter() - tic
 
         def keep(sorted_grasps: GraspSet, j: int) -> bool:
@@ -232,7 +237,7 @@ class FlexLoG:
                 start = time.perf_counter()
                 block = np.arange(j, min(j + cfg.check_block, len(sorted_grasps)))
                 block = block[~checked[block]]
-                check = check_grasps(near, sorted_grasps.take(block), self.gripper, min_between=cfg.min_between)
+                check = checker.check(sorted_grasps.take(block), min_between=cfg.min_between)
                 free[block] = ~check.collides & ~check.empty
                 checked[block] = True
                 seconds += time.perf_counter() - start

@@ -16,10 +16,13 @@ p = f, l = 0.04). The tail is on by default, as in graspnetAPI's collision check
 collision filter; FLEXLOG_SPEC.md's metric names only fingers and palm, so `flexlog.evaluation` uses
 `GripperModel(tail_length=0.0)` unless told otherwise.
 
-`check_grasps` is exact for these boxes and bounded in time and memory: points are binned into small cells, a KD-tree
-over the cell centroids returns the cells near each grasp (a ball around the gripper's extent), cells that cannot
-touch the boxes are dropped in G, and only the points of the remaining cells are transformed into G and tested, in
-chunks of at most `chunk` point-grasp pairs.
+`check_grasps` is exact for these boxes and bounded in time and memory. With the compiled kernels (`flexlog.compiled`)
+the points are sorted into a dense grid of 1 cm cells and each grasp tests, in G, the points of the cells inside the
+axis-aligned box around its gripper. The plain numpy path bins the points into small cells, a KD-tree over the cell
+centroids returns the cells near each grasp (a ball around the gripper's extent), cells that cannot touch the boxes
+are dropped in G, and only the points of the remaining cells are transformed into G and tested, in chunks of at most
+`chunk` point-grasp pairs. Both count the same points (tests/test_compiled.py); the compiled one is 5-8x faster
+(300 grasps against 20k-60k points). `PointChecker` indexes the points once for many grasp sets.
 """
 
 from dataclasses import dataclass
@@ -28,6 +31,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from flexlog import compiled
 from flexlog.grasp import DEFAULT_HEIGHT, MAX_WIDTH, GraspSet
 
 _CELL_SIZE = 0.01  # m, cell edge of the coarse culling grid
@@ -140,16 +144,69 @@ def check_grasps(points: np.ndarray, grasps: GraspSet, gripper: GripperModel | N
 
     points: (N, 3) float, frame F, metres. A grasp collides when a point lies inside a finger, the palm or the tail;
     it is empty when fewer than `min_between` points lie in the closing region (|y| <= w/2 - between_margin, see
-    the module docstring). Widths are clipped to [0, gripper.max_width]. Empty K or N are fine.
+    the module docstring). Widths are clipped to [0, gripper.max_width]. Empty K or N are fine. To check several
+    grasp sets against the same points, index them once with `PointChecker`.
     """
-    g = gripper or GripperModel()
-    k = len(grasps)
-    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    n_between = np.zeros(k, dtype=np.int64)
-    n_colliding = np.zeros(k, dtype=np.int64)
-    if k and len(points):
-        _count(points, grasps, g, float(between_margin), max(int(chunk), 1), n_between, n_colliding)
-    return GripperCheck(n_colliding > 0, n_between < min_between, n_between, n_colliding)
+    return PointChecker(points, gripper, chunk).check(grasps, min_between, between_margin)
+
+
+class PointChecker:
+    """Points indexed once for `check_grasps` on many grasp sets (the detector checks its candidates block by
+    block, in score order). With the compiled kernels (`flexlog.compiled`) the points are sorted into a dense grid
+    of 1 cm cells and each grasp tests the points of the cells around its gripper; otherwise the plain numpy path
+    (cells, a KD-tree over their centroids, chunks of at most `chunk` point-grasp pairs) runs. Same counts."""
+
+    def __init__(self, points: np.ndarray, gripper: GripperModel | None = None, chunk: int = _CHUNK):
+        self.points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        self.gripper = gripper or GripperModel()
+        self.chunk = max(int(chunk), 1)
+        self._index = None
+
+    def check(self, grasps: GraspSet, min_between: int = 10, between_margin: float = 0.0) -> GripperCheck:
+        k = len(grasps)
+        n_between = np.zeros(k, dtype=np.int64)
+        n_colliding = np.zeros(k, dtype=np.int64)
+        if k and len(self.points):
+            if compiled.enabled():
+                self._count_compiled(grasps, float(between_margin), n_between, n_colliding)
+            else:
+                if self._index is None:
+                    cells = _Cells(self.points, _CELL_SIZE)
+                    self._index = (cells, cKDTree(cells.centroid))
+                _count(*self._index, grasps, self.gripper, float(between_margin), self.chunk, n_between,
+                       n_colliding)
+        return GripperCheck(n_colliding > 0, n_between < min_between, n_between, n_colliding)
+
+    def _count_compiled(self, grasps: GraspSet, margin: float, n_between: np.ndarray, n_colliding: np.ndarray):
+        if self._index is None:
+            self._index = _grid(self.points)
+        points, start, dims, lo, size = self._index
+        g = self.gripper
+        hw = np.clip(grasps.width, 0.0, g.max_width) / 2
+        compiled.gripper_counts(points, start, dims, lo, size, np.ascontiguousarray(grasps.R),
+                                np.ascontiguousarray(grasps.t), hw, np.ascontiguousarray(grasps.depth),
+                                grasps.height / 2, g.finger_width, g.back, g.palm_depth, g.tail_length, margin,
+                                n_between, n_colliding)
+
+
+_MAX_GRID_CELLS = 1 << 23
+
+
+def _grid(points: np.ndarray):
+    """(points sorted by cell, cell starts (n_cells + 1,), dims (3,), lower corner (3,), cell edge) of a dense grid
+    of `_CELL_SIZE` cells (coarser when the cloud's extent would need more than `_MAX_GRID_CELLS`)."""
+    lo = points.min(axis=0)
+    extent = points.max(axis=0) - lo
+    size = _CELL_SIZE
+    while np.prod(np.floor(extent / size) + 1) > _MAX_GRID_CELLS:
+        size *= 2
+    ijk = np.floor((points - lo) / size).astype(np.int64)
+    dims = ijk.max(axis=0) + 1
+    key = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+    order = np.argsort(key, kind="stable")
+    start = np.zeros(int(np.prod(dims)) + 1, dtype=np.int64)
+    np.cumsum(np.bincount(key, minlength=len(start) - 1), out=start[1:])
+    return np.ascontiguousarray(points[order]), start, dims.astype(np.int64), lo, float(size)
 
 
 class _Cells:
@@ -200,7 +257,8 @@ def _blocks(counts: np.ndarray, limit: int):
         a = b
 
 
-def _count(points, grasps, g: GripperModel, margin: float, chunk: int, n_between, n_colliding):
+def _count(cells: "_Cells", tree: cKDTree, grasps, g: GripperModel, margin: float, chunk: int, n_between,
+           n_colliding):
     R, t = grasps.R, grasps.t
     hw = np.clip(grasps.width, 0.0, g.max_width) / 2
     d, hh = grasps.depth, grasps.height / 2
@@ -214,8 +272,6 @@ def _count(points, grasps, g: GripperModel, margin: float, chunk: int, n_between
     radius = np.linalg.norm(np.column_stack([(front - x_lo) / 2, a_half_y, hh]), axis=1)
     centres = t + R[:, :, 0] * centre_x[:, None]
 
-    cells = _Cells(points, _CELL_SIZE)
-    tree = cKDTree(cells.centroid)
     reach = radius + cells.radius.max()
     for g0 in range(0, len(grasps), _GRASP_BLOCK):
         g1 = min(g0 + _GRASP_BLOCK, len(grasps))

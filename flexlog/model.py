@@ -30,9 +30,11 @@ import math
 from dataclasses import asdict, dataclass, field, fields
 from typing import NamedTuple
 
+import numpy as np
 import torch
 from torch import nn
 
+from flexlog import compiled
 from flexlog.anchors import initial_anchors
 
 ENCODERS = ("pointmlp", "pointnet")
@@ -234,17 +236,29 @@ class _GroupStage(nn.Module):
         K, n, _ = features.shape
         _, m, k = neighbours.shape
         f = torch.cat([features, xyz], dim=-1)  # (K, n, c)
-        flat = (neighbours + (torch.arange(K, device=f.device) * n).view(K, 1, 1)).reshape(-1)
         f_centre = f[:, :m]
         sigma = _grouped_std(f, neighbours).view(K, 1, 1)
         g = self.neighbour(f * self.alpha)  # (K, n, C_out)
         c_out = g.shape[-1]
-        g_max = g.reshape(K * n, c_out).index_select(0, flat).view(K, m, k, c_out).amax(dim=2)
+        if not g.requires_grad and g.device.type == "cpu" and g.dtype == torch.float32 and compiled.enabled():
+            # The compiled max-pool (inference only: it has no backward), 3x faster than the gather below.
+            g_max = torch.from_numpy(compiled.gather_max(np.ascontiguousarray(g.numpy()), neighbours.numpy()))
+        else:
+            flat = (neighbours + (torch.arange(K, device=f.device) * n).view(K, 1, 1)).reshape(-1)
+            g_max = g.reshape(K * n, c_out).index_select(0, flat).view(K, m, k, c_out).amax(dim=2)
         y = (g_max - g[:, :m]) / sigma + self.neighbour(self.beta) + self.centre(f_centre)
         y = torch.relu(self.norm(y.reshape(K * m, c_out))).view(K, m, c_out)
         for block in self.blocks:
             y = block(y)
         return y
+
+
+def _nearest(distances: torch.Tensor, k: int) -> torch.Tensor:
+    """(K, m, k) indices of the k smallest entries of each row of distances (K, m, n), in no particular order:
+    the compiled kernel on CPU (twice as fast as topk there; ties go to the lower index), topk elsewhere."""
+    if distances.device.type == "cpu" and distances.dtype == torch.float32 and compiled.enabled():
+        return torch.from_numpy(compiled.smallest_k(distances.detach().numpy(), k))
+    return distances.topk(k, dim=-1, largest=False, sorted=False).indices
 
 
 class PointMLPEncoder(nn.Module):
@@ -267,7 +281,7 @@ class PointMLPEncoder(nn.Module):
         distances = squared_distances(xyz[:, :self.stage_points[0]], xyz)  # (K, m_0, N)
         n = xyz.shape[1]
         for m, stage in zip(self.stage_points, self.stages, strict=True):
-            neighbours = distances[:, :m, :n].topk(self.k, dim=-1, largest=False, sorted=False).indices
+            neighbours = _nearest(distances[:, :m, :n], self.k)
             features = stage(features, xyz[:, :n], neighbours)
             n = m
         return torch.cat([features.amax(dim=1), features.mean(dim=1)], dim=-1)

@@ -416,10 +416,11 @@ def fit_support_plane(points: np.ndarray, threshold: float = 0.006, iterations: 
     if counts[best] < min_share * len(sample):
         return None
     normal, point = normals[best], a[best]
-    for _ in range(2):  # least squares on the inliers
+    for _ in range(2):  # least squares on the inliers: the scatter matrix's least eigenvector (as the SVD's)
         inliers = points[np.abs((points - point) @ normal) < threshold]
         if len(inliers) < 3:
             return None
         point = inliers.mean(axis=0)
-        normal = np.linalg.svd(inliers - point, full_matrices=False)[2][2]
+        centred = inliers - point
+        normal = np.linalg.eigh(centred.T @ centred)[1][:, 0]
     return (-normal if normal @ point > 0 else normal), point

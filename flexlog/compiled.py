@@ -1,0 +1,170 @@
+"""Compiled CPU kernels (numba) for the hot loops: the k nearest neighbours and the neighbour max-pool of the Local
+Grasp model, and the gripper-box point counts of `flexlog.gripper.check_grasps`.
+
+The optional fast backend of `flexlog.pointops` and `flexlog.gripper` (STYLE.md: every point op keeps its plain
+torch / numpy path, and these kernels give the same results). `AVAILABLE` is False when numba cannot be imported
+or when the environment variable FLEXLOG_COMPILED=0 turns the kernels off; callers then take the plain path.
+Kernels compile on first use and cache the machine code next to this file (`cache=True`: a few seconds once per
+machine, then about 0.1 s per process to load).
+
+Each kernel states what it returns in the terms of its plain twin; the tests compare the two on random inputs.
+"""
+
+import os
+
+import numpy as np
+
+try:
+    if os.environ.get("FLEXLOG_COMPILED", "1") == "0":
+        raise ImportError("turned off by FLEXLOG_COMPILED=0")
+    import numba
+    from numba import njit, prange
+
+    if "NUMBA_THREADING_LAYER" not in os.environ:
+        # numba's own thread pool: no second OpenMP runtime beside torch's, and safe in forked workers.
+        numba.config.THREADING_LAYER = "workqueue"
+    AVAILABLE = True
+except ImportError:  # pragma: no cover - exercised by FLEXLOG_COMPILED=0
+    AVAILABLE = False
+
+    def njit(*args, **kwargs):  # noqa: D103 - a stand-in so the module still imports
+        return (lambda f: f) if not args or not callable(args[0]) else args[0]
+
+    prange = range
+
+
+def enabled() -> bool:
+    """Whether the compiled kernels are used (numba importable and FLEXLOG_COMPILED is not 0)."""
+    return AVAILABLE
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# k nearest neighbours on a distance matrix
+
+
+@njit(cache=True, parallel=True)
+def smallest_k(D, k):
+    """(R, M, k) int64: the indices of the k smallest entries of each row of D (R, M, N) float32 (k <= N), in no
+    particular order (as torch.topk(sorted=False)); among equal values the lower index wins."""
+    R, M, N = D.shape
+    out = np.empty((R, M, k), dtype=np.int64)
+    for r in prange(R):
+        vals = np.empty(k, dtype=np.float32)
+        idx = np.empty(k, dtype=np.int64)
+        for i in range(M):
+            row = D[r, i]
+            for j in range(k):  # a sorted list of the first k, ascending
+                v = row[j]
+                t = j
+                while t > 0 and vals[t - 1] > v:
+                    vals[t] = vals[t - 1]
+                    idx[t] = idx[t - 1]
+                    t -= 1
+                vals[t] = v
+                idx[t] = j
+            worst = vals[k - 1]
+            for j in range(k, N):
+                v = row[j]
+                if v < worst:
+                    t = k - 1
+                    while t > 0 and vals[t - 1] > v:
+                        vals[t] = vals[t - 1]
+                        idx[t] = idx[t - 1]
+                        t -= 1
+                    vals[t] = v
+                    idx[t] = j
+                    worst = vals[k - 1]
+            out[r, i, :] = idx
+    return out
+
+
+@njit(cache=True, parallel=True)
+def gather_max(g, neighbours):
+    """(K, m, C) float32: out[b, i] = max over j of g[b, neighbours[b, i, j]], for g (K, n, C) float32 and
+    neighbours (K, m, k) int64 (PointMLP's max-pool over the grouped neighbours, without the (K, m, k, C) copy)."""
+    K, m, k = neighbours.shape
+    C = g.shape[2]
+    out = np.empty((K, m, C), dtype=np.float32)
+    for bi in prange(K * m):
+        b, i = bi // m, bi % m
+        row = out[b, i]
+        row[:] = g[b, neighbours[b, i, 0]]
+        for j in range(1, k):
+            src = g[b, neighbours[b, i, j]]
+            for c in range(C):
+                if src[c] > row[c]:
+                    row[c] = src[c]
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The gripper's boxes against points
+
+
+@njit(cache=True, parallel=True)
+def gripper_counts(points, cell_start, dims, lo, size, R, t, hw, d, hh, f, b, p, tail, margin, n_between,
+                   n_colliding):
+    """Per grasp k, the points inside a finger, the palm or the tail (n_colliding) and in the closing region
+    (n_between), with `flexlog.gripper`'s inequalities (its module docstring); hw = half the clipped width.
+
+    points: (N, 3) float64 sorted by cell, cell c = (i * dims[1] + j) * dims[2] + l of edge `size` from corner lo
+    holding points[cell_start[c]:cell_start[c + 1]]. Each grasp visits the cells of the axis-aligned box around
+    its gripper (fingers, palm, tail and closing region); the cells of one (i, j) column are one run."""
+    K = R.shape[0]
+    nx, ny, nz = dims[0], dims[1], dims[2]
+    x_lo = -b - p - tail
+    for k in prange(K):
+        front = max(d[k], -b)
+        half_y = max(hw[k] + f, hw[k] - margin)
+        mn = np.full(3, np.inf)
+        mx = np.full(3, -np.inf)
+        for sx in (x_lo, front):
+            for sy in (-half_y, half_y):
+                for sz in (-hh[k], hh[k]):
+                    for a in range(3):
+                        v = t[k, a] + R[k, a, 0] * sx + R[k, a, 1] * sy + R[k, a, 2] * sz
+                        mn[a] = min(mn[a], v)
+                        mx[a] = max(mx[a], v)
+        i0 = max(int(np.floor((mn[0] - 1e-9 - lo[0]) / size)), 0)
+        i1 = min(int(np.floor((mx[0] + 1e-9 - lo[0]) / size)), nx - 1)
+        j0 = max(int(np.floor((mn[1] - 1e-9 - lo[1]) / size)), 0)
+        j1 = min(int(np.floor((mx[1] + 1e-9 - lo[1]) / size)), ny - 1)
+        l0 = max(int(np.floor((mn[2] - 1e-9 - lo[2]) / size)), 0)
+        l1 = min(int(np.floor((mx[2] + 1e-9 - lo[2]) / size)), nz - 1)
+        between = 0
+        colliding = 0
+        if l1 < l0:
+            i1 = i0 - 1  # the box misses the grid
+        for i in range(i0, i1 + 1):
+            for j in range(j0, j1 + 1):
+                column = (i * ny + j) * nz
+                for q in range(cell_start[column + l0], cell_start[column + l1 + 1]):
+                    dx = points[q, 0] - t[k, 0]
+                    dy = points[q, 1] - t[k, 1]
+                    dz = points[q, 2] - t[k, 2]
+                    z = dx * R[k, 0, 2] + dy * R[k, 1, 2] + dz * R[k, 2, 2]
+                    if not abs(z) < hh[k]:
+                        continue
+                    x = dx * R[k, 0, 0] + dy * R[k, 1, 0] + dz * R[k, 2, 0]
+                    ay = abs(dx * R[k, 0, 1] + dy * R[k, 1, 1] + dz * R[k, 2, 1])
+                    in_x = x > -b and x < d[k]
+                    if in_x and ay <= hw[k] - margin:
+                        between += 1
+                    if (in_x and ay > hw[k] and ay < hw[k] + f) or (x <= -b and x > -b - p and ay < hw[k] + f) \
+                            or (tail > 0 and x <= -b - p and x > x_lo and ay < f / 2):
+                        colliding += 1
+        n_between[k] = between
+        n_colliding[k] = colliding
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel now, on tiny inputs, so the first detection is not slow."""
+    if not AVAILABLE:
+        return
+    smallest_k(np.zeros((1, 2, 4), dtype=np.float32), 2)
+    gather_max(np.zeros((1, 4, 2), dtype=np.float32), np.zeros((1, 2, 2), dtype=np.int64))
+    one = np.ones(1)
+    gripper_counts(np.zeros((1, 3)), np.array([0, 1], np.int64), np.ones(3, np.int64), np.zeros(3), 0.01,
+                   np.eye(3)[None], np.zeros((1, 3)), one, one, one, 0.01, 0.02, 0.01, 0.04, 0.0,
+                   np.zeros(1, np.int64), np.zeros(1, np.int64))
+

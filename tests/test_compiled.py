@@ -1,0 +1,92 @@
+"""The compiled kernels (flexlog.compiled) give the plain torch / numpy paths' results."""
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from flexlog import compiled
+from flexlog.grasp import GraspSet
+from flexlog.gripper import GripperModel, PointChecker, check_grasps
+from flexlog.model import LocalGraspModel, LoGConfig
+
+pytestmark = pytest.mark.skipif(not compiled.AVAILABLE, reason="numba is not importable")
+
+
+@pytest.fixture
+def plain(monkeypatch):
+    """Call the returned function to run code on the plain path."""
+    def run(fn, *args, **kwargs):
+        with monkeypatch.context() as m:
+            m.setattr(compiled, "AVAILABLE", False)
+            return fn(*args, **kwargs)
+    return run
+
+
+def test_smallest_k_picks_the_k_smallest_of_each_row_lower_index_on_ties():
+    rng = np.random.default_rng(0)
+    D = rng.random((3, 7, 50)).astype(np.float32)
+    D[0, 0, :] = 1.0  # all equal: the first k indices
+    D[1, 2, [4, 9, 30]] = -1.0
+    idx = compiled.smallest_k(D, 5)
+    assert idx.shape == (3, 7, 5)
+    assert sorted(idx[0, 0].tolist()) == [0, 1, 2, 3, 4]
+    assert {4, 9, 30} <= set(idx[1, 2].tolist())
+    reference = np.sort(D, axis=-1)[..., :5]
+    np.testing.assert_array_equal(np.sort(np.take_along_axis(D, idx, axis=-1), axis=-1), reference)
+    assert all(len(set(row.tolist())) == 5 for row in idx.reshape(-1, 5))
+
+
+def test_gather_max_is_the_max_over_the_gathered_rows():
+    rng = np.random.default_rng(1)
+    g = rng.normal(size=(2, 30, 8)).astype(np.float32)
+    nb = rng.integers(0, 30, (2, 6, 4))
+    out = compiled.gather_max(g, nb)
+    expected = np.stack([g[b][nb[b]].max(axis=1) for b in range(2)])
+    np.testing.assert_array_equal(out, expected)
+
+
+def test_the_local_grasp_model_gives_the_same_output_compiled_and_plain(plain):
+    torch.manual_seed(0)
+    model = LocalGraspModel(LoGConfig()).eval()
+    points = torch.from_numpy(np.random.default_rng(2).uniform(-0.05, 0.05, (5, 512, 3)).astype(np.float32))
+    with torch.inference_mode():
+        fast = model(points)
+        slow = plain(model, points)
+    for a, b in zip(fast, slow, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
+def _random_grasps(k: int, seed: int) -> GraspSet:
+    rng = np.random.default_rng(seed)
+    R = Rotation.random(k, random_state=seed).as_matrix()
+    return GraspSet(R, rng.uniform(-0.1, 0.1, (k, 3)), rng.uniform(0.0, 0.12, k), rng.uniform(-0.03, 0.04, k),
+                    rng.uniform(0.005, 0.03, k))
+
+
+@pytest.mark.parametrize("gripper", [GripperModel(), GripperModel(tail_length=0.0)])
+@pytest.mark.parametrize("margin", [0.0, 0.004])
+def test_point_checker_counts_match_the_plain_path(plain, gripper, margin):
+    rng = np.random.default_rng(3)
+    points = rng.uniform(-0.15, 0.15, (20000, 3))
+    grasps = _random_grasps(300, 4)
+    fast = check_grasps(points, grasps, gripper, between_margin=margin)
+    slow = plain(check_grasps, points, grasps, gripper, between_margin=margin)
+    np.testing.assert_array_equal(fast.n_between, slow.n_between)
+    np.testing.assert_array_equal(fast.n_colliding, slow.n_colliding)
+    assert fast.n_between.sum() > 1000 and fast.n_colliding.sum() > 1000  # the test has something to compare
+    # One index, many grasp sets (the detector's blocks): the same counts as checking them all at once.
+    checker = PointChecker(points, gripper)
+    parts = [checker.check(grasps.take(np.arange(a, min(a + 64, 300))), between_margin=margin) for a in (0, 64, 128,
+                                                                                                         192, 256)]
+    np.testing.assert_array_equal(np.concatenate([p.n_colliding for p in parts]), fast.n_colliding)
+
+
+def test_point_checker_handles_a_cloud_too_wide_for_a_fine_grid(plain):
+    rng = np.random.default_rng(5)
+    points = np.vstack([rng.uniform(-0.1, 0.1, (5000, 3)), [[400.0, -300.0, 250.0]]])  # one far outlier
+    grasps = _random_grasps(50, 6)
+    fast = check_grasps(points, grasps)
+    slow = plain(check_grasps, points, grasps)
+    np.testing.assert_array_equal(fast.n_between, slow.n_between)
+    np.testing.assert_array_equal(fast.n_colliding, slow.n_colliding)
