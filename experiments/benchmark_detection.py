@@ -2,6 +2,8 @@
 
     python -m experiments.benchmark_detection --out runs/benchmark_detection --scenes 30 \
         [--log_checkpoint path/to/log.pt] [--heatmap_checkpoint path/to/heatmap.pt]
+    python -m experiments.benchmark_detection --out runs/ablation --scenes 10 --detectors \
+        --ablation default=runs/abl/default/log.pt pointnet=runs/abl/pointnet/log.pt   # the model ablation
 
 For each object split and each held-out seed: pour `--objects` objects of that split onto the table, settle,
 render the station camera with its noise model, run every detector on the same depth image, and score the grasps
@@ -14,6 +16,7 @@ the run goes on. Writes report.json and report.md to `--out`.
 """
 
 import argparse
+import dataclasses
 import json
 import time
 import traceback
@@ -54,20 +57,35 @@ class Tally:
     errors: list = field(default_factory=list)
 
 
+DETECTORS = ("uniform", "heatmap", "antipodal")
+
+
 def make_detectors(log_checkpoint: Path | None, heatmap_checkpoint: Path | None, k_regions: int,
-                   workspace: list[float] | None = None) -> tuple[list[DetectorEntry], str]:
+                   workspace: list[float] | None = None, detectors: tuple[str, ...] = DETECTORS,
+                   variants: list[tuple[str, Path]] | None = None) -> tuple[list[DetectorEntry], str]:
+    """The detectors to compare: FlexLoG with uniform and heatmap guidance and the antipodal baseline (those named
+    in `detectors`), plus FlexLoG-heatmap with each (label, LoG checkpoint) of `variants` (a model ablation; they
+    share the heatmap network)."""
     log = log_checkpoint if log_checkpoint is not None else SHIPPED_LOG
     heatmap = heatmap_checkpoint if heatmap_checkpoint is not None else SHIPPED_HEATMAP
     flexlog = FlexLoG.from_checkpoint(log, heatmap)
     weights = f"LoG weights {log}, heatmap weights {heatmap}"
     flexlog.config.max_regions = k_regions
     flexlog.config.workspace = list(workspace or [])
-    baseline = AntipodalDetector()
-    entries = [DetectorEntry("FlexLoG-uniform", flexlog.detect, lambda: flexlog.last.timings, Uniform())]
-    if flexlog.heatmap_model is not None:
+    entries = []
+    if "uniform" in detectors:
+        entries.append(DetectorEntry("FlexLoG-uniform", flexlog.detect, lambda: flexlog.last.timings, Uniform()))
+    if "heatmap" in detectors and flexlog.heatmap_model is not None:
         entries.append(DetectorEntry("FlexLoG-heatmap", flexlog.detect, lambda: flexlog.last.timings,
-                                     Heatmap(k=k_regions), toap=False))
-    entries.append(DetectorEntry("antipodal", baseline.detect, lambda: baseline.last_timings, Uniform()))
+                                     Heatmap(k=k_regions), toap="uniform" not in detectors))
+    for label, path in variants or []:
+        variant = FlexLoG.from_checkpoint(path, heatmap, dataclasses.replace(flexlog.config))
+        entries.append(DetectorEntry(f"FlexLoG-heatmap [{label}]", variant.detect,
+                                     lambda v=variant: v.last.timings, Heatmap(k=k_regions), toap=False))
+        weights += f"; [{label}] LoG weights {path}"
+    if "antipodal" in detectors:
+        baseline = AntipodalDetector()
+        entries.append(DetectorEntry("antipodal", baseline.detect, lambda: baseline.last_timings, Uniform()))
     return entries, weights
 
 
@@ -98,13 +116,17 @@ def scene_objects(view: RenderedView) -> SceneObjects:
 
 
 def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: int, log_checkpoint: Path | None,
-        heatmap_checkpoint: Path | None, k_regions: int) -> dict:
+        heatmap_checkpoint: Path | None, k_regions: int, detectors: tuple[str, ...] = DETECTORS,
+        variants: list[tuple[str, Path]] | None = None) -> dict:
     torch.set_num_threads(2)
     from experiments.pipeline import station_workspace
 
     workspace = station_workspace(load_scenario("demo"))
-    detectors, weights = make_detectors(log_checkpoint, heatmap_checkpoint, k_regions, workspace)
-    held_out = check_held_out(log_checkpoint or SHIPPED_LOG, range(seed_offset, seed_offset + scenes))
+    detectors, weights = make_detectors(log_checkpoint, heatmap_checkpoint, k_regions, workspace, detectors, variants)
+    if not detectors:
+        raise ValueError("no detector to run: name at least one of --detectors or give --ablation")
+    held_out = "; ".join(check_held_out(path, range(seed_offset, seed_offset + scenes))
+                         for path in [log_checkpoint or SHIPPED_LOG] + [p for _, p in variants or []])
     tallies = {(d.name, s): Tally() for d in detectors for s in splits}
     for split in splits:
         for i in range(scenes):
@@ -183,12 +205,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--log_checkpoint", type=Path, default=None)
     parser.add_argument("--heatmap_checkpoint", type=Path, default=None)
     parser.add_argument("--k_regions", type=int, default=48)
+    parser.add_argument("--detectors", nargs="*", default=list(DETECTORS), choices=DETECTORS,
+                        help="which of FlexLoG-uniform, FlexLoG-heatmap and the antipodal baseline to run")
+    parser.add_argument("--ablation", nargs="+", default=[], metavar="LABEL=LOG.pt",
+                        help="also FlexLoG-heatmap with these LoG checkpoints (the model ablation)")
     args = parser.parse_args(argv)
-    for path in (args.log_checkpoint, args.heatmap_checkpoint):
+    variants = []
+    for item in args.ablation:
+        label, sep, path = item.partition("=")
+        if not sep or not label or not path:
+            parser.error(f"--ablation takes LABEL=LOG.pt, got {item!r}")
+        variants.append((label, Path(path)))
+    for path in [args.log_checkpoint, args.heatmap_checkpoint] + [p for _, p in variants]:
         if path is not None and not path.is_file():
             parser.error(f"checkpoint not found: {path}")
+    if not args.detectors and not variants:
+        parser.error("nothing to run: --detectors is empty and there is no --ablation")
     run(args.out, args.scenes, args.objects, args.splits, args.seed_offset, args.log_checkpoint,
-        args.heatmap_checkpoint, args.k_regions)
+        args.heatmap_checkpoint, args.k_regions, tuple(args.detectors), variants)
     return 0
 
 

@@ -1,6 +1,7 @@
 """The shipped FlexLoG weights (flexlog/weights): they load, describe how they were made, and detect real grasps."""
 
 import numpy as np
+import pytest
 import torch
 
 from experiments.benchmark_detection import check_held_out, scene_objects
@@ -48,3 +49,15 @@ def test_pretrained_detector_finds_good_grasps_on_a_rendered_scene():
     target = view.visible_objects()[0]
     target_grasps = detector.detect(view.depth, intrinsics, Mask(view.label == target.label), X_WC=view.X_WC)
     assert len(target_grasps) >= 1
+
+
+def test_benchmark_cli_rejects_a_bad_ablation_and_an_empty_run(capsys):
+    from experiments.benchmark_detection import main
+
+    for argv, message in ((["--ablation", "no_equals_sign"], "LABEL=LOG.pt"),
+                          (["--ablation", "x=/no/such/log.pt"], "checkpoint not found"),
+                          (["--detectors"], "nothing to run")):
+        with pytest.raises(SystemExit) as exit_info:
+            main(argv)
+        assert exit_info.value.code == 2
+        assert message in capsys.readouterr().err
