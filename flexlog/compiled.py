@@ -10,7 +10,9 @@ machine, then about 0.1 s per process to load).
 Each kernel states what it returns in the terms of its plain twin; the tests compare the two on random inputs.
 """
 
+import functools
 import os
+import threading
 
 import numpy as np
 
@@ -21,7 +23,8 @@ try:
     from numba import njit, prange
 
     if "NUMBA_THREADING_LAYER" not in os.environ:
-        # numba's own thread pool: no second OpenMP runtime beside torch's, and safe in forked workers.
+        # numba's own thread pool: no second OpenMP runtime beside torch's, and safe in forked workers. It must
+        # not be entered from two threads at once, so every kernel runs behind one lock (`_serialised`).
         numba.config.THREADING_LAYER = "workqueue"
     AVAILABLE = True
 except ImportError:  # pragma: no cover - exercised by FLEXLOG_COMPILED=0
@@ -43,7 +46,7 @@ def enabled() -> bool:
 
 
 @njit(cache=True, parallel=True)
-def smallest_k(D, k):
+def _smallest_k(D, k):
     """(R, M, k) int64: the indices of the k smallest entries of each row of D (R, M, N) float32 (k <= N), in no
     particular order (as torch.topk(sorted=False)); among equal values the lower index wins."""
     R, M, N = D.shape
@@ -79,7 +82,7 @@ def smallest_k(D, k):
 
 
 @njit(cache=True, parallel=True)
-def gather_max(g, neighbours):
+def _gather_max(g, neighbours):
     """(K, m, C) float32: out[b, i] = max over j of g[b, neighbours[b, i, j]], for g (K, n, C) float32 and
     neighbours (K, m, k) int64 (PointMLP's max-pool over the grouped neighbours, without the (K, m, k, C) copy)."""
     K, m, k = neighbours.shape
@@ -102,7 +105,7 @@ def gather_max(g, neighbours):
 
 
 @njit(cache=True, parallel=True)
-def gripper_counts(points, cell_start, dims, lo, size, R, t, hw, d, hh, f, b, p, tail, margin, n_between,
+def _gripper_counts(points, cell_start, dims, lo, size, R, t, hw, d, hh, f, b, p, tail, margin, n_between,
                    n_colliding):
     """Per grasp k, the points inside a finger, the palm or the tail (n_colliding) and in the closing region
     (n_between), with `flexlog.gripper`'s inequalities (its module docstring); hw = half the clipped width.
@@ -155,6 +158,23 @@ def gripper_counts(points, cell_start, dims, lo, size, R, t, hw, d, hh, f, b, p,
                         colliding += 1
         n_between[k] = between
         n_colliding[k] = colliding
+
+
+_LOCK = threading.Lock()
+
+
+def _serialised(kernel):
+    """The kernel behind a lock: numba's workqueue pool must not be entered from two threads at once."""
+    @functools.wraps(kernel)
+    def call(*args):
+        with _LOCK:
+            return kernel(*args)
+    return call
+
+
+smallest_k = _serialised(_smallest_k)
+gather_max = _serialised(_gather_max)
+gripper_counts = _serialised(_gripper_counts)
 
 
 def warm_up() -> None:

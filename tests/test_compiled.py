@@ -10,7 +10,7 @@ from flexlog.grasp import GraspSet
 from flexlog.gripper import GripperModel, PointChecker, check_grasps
 from flexlog.model import LocalGraspModel, LoGConfig
 
-pytestmark = pytest.mark.skipif(not compiled.AVAILABLE, reason="numba is not importable")
+needs_numba = pytest.mark.skipif(not compiled.AVAILABLE, reason="numba is not importable or FLEXLOG_COMPILED=0")
 
 
 @pytest.fixture
@@ -23,6 +23,7 @@ def plain(monkeypatch):
     return run
 
 
+@needs_numba
 def test_smallest_k_picks_the_k_smallest_of_each_row_lower_index_on_ties():
     rng = np.random.default_rng(0)
     D = rng.random((3, 7, 50)).astype(np.float32)
@@ -37,6 +38,7 @@ def test_smallest_k_picks_the_k_smallest_of_each_row_lower_index_on_ties():
     assert all(len(set(row.tolist())) == 5 for row in idx.reshape(-1, 5))
 
 
+@needs_numba
 def test_gather_max_is_the_max_over_the_gathered_rows():
     rng = np.random.default_rng(1)
     g = rng.normal(size=(2, 30, 8)).astype(np.float32)
@@ -46,6 +48,7 @@ def test_gather_max_is_the_max_over_the_gathered_rows():
     np.testing.assert_array_equal(out, expected)
 
 
+@needs_numba
 def test_the_local_grasp_model_gives_the_same_output_compiled_and_plain(plain):
     torch.manual_seed(0)
     model = LocalGraspModel(LoGConfig()).eval()
@@ -64,6 +67,7 @@ def _random_grasps(k: int, seed: int) -> GraspSet:
                     rng.uniform(0.005, 0.03, k))
 
 
+@needs_numba
 @pytest.mark.parametrize("gripper", [GripperModel(), GripperModel(tail_length=0.0)])
 @pytest.mark.parametrize("margin", [0.0, 0.004])
 def test_point_checker_counts_match_the_plain_path(plain, gripper, margin):
@@ -82,6 +86,7 @@ def test_point_checker_counts_match_the_plain_path(plain, gripper, margin):
     np.testing.assert_array_equal(np.concatenate([p.n_colliding for p in parts]), fast.n_colliding)
 
 
+@needs_numba
 def test_point_checker_handles_a_cloud_too_wide_for_a_fine_grid(plain):
     rng = np.random.default_rng(5)
     points = np.vstack([rng.uniform(-0.1, 0.1, (5000, 3)), [[400.0, -300.0, 250.0]]])  # one far outlier
@@ -90,3 +95,28 @@ def test_point_checker_handles_a_cloud_too_wide_for_a_fine_grid(plain):
     slow = plain(check_grasps, points, grasps)
     np.testing.assert_array_equal(fast.n_between, slow.n_between)
     np.testing.assert_array_equal(fast.n_colliding, slow.n_colliding)
+
+
+@needs_numba
+def test_kernels_can_be_called_from_several_threads_at_once():
+    from concurrent.futures import ThreadPoolExecutor
+
+    rng = np.random.default_rng(7)
+    points = rng.uniform(-0.15, 0.15, (5000, 3))
+    grasps = _random_grasps(100, 8)
+    expected = check_grasps(points, grasps).n_colliding
+    with ThreadPoolExecutor(4) as pool:
+        results = list(pool.map(lambda _: check_grasps(points, grasps).n_colliding, range(8)))
+    for r in results:
+        np.testing.assert_array_equal(r, expected)
+
+
+def test_flexlog_compiled_0_turns_the_kernels_off():
+    import os
+    import subprocess
+    import sys
+
+    code = "from flexlog import compiled; print(compiled.enabled())"
+    out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "FLEXLOG_COMPILED": "0"},
+                         capture_output=True, text=True, check=True).stdout.strip()
+    assert out == "False"
