@@ -1,5 +1,5 @@
-"""Compiled CPU kernels (numba) for the hot loops: the k nearest neighbours and the neighbour max-pool of the Local
-Grasp model, and the gripper-box point counts of `flexlog.gripper.check_grasps`.
+"""Compiled CPU kernels (numba) for the hot loops: the ball query of the regions, the k nearest neighbours and the
+neighbour max-pool of the Local Grasp model, and the gripper-box point counts of `flexlog.gripper.check_grasps`.
 
 The optional fast backend of `flexlog.pointops` and `flexlog.gripper` (STYLE.md: every point op keeps its plain
 torch / numpy path, and these kernels give the same results). `AVAILABLE` is False when numba cannot be imported
@@ -160,6 +160,71 @@ def _gripper_counts(points, cell_start, dims, lo, size, R, t, hw, d, hh, f, b, p
         n_colliding[k] = colliding
 
 
+# ----------------------------------------------------------------------------------------------------------------
+# Ball query
+
+
+@njit(cache=True)
+def _hash32(j):
+    """murmur3 fmix32 of a point index (as `pointops._hash32_torch`)."""
+    m = np.uint64(0xFFFFFFFF)
+    h = (np.uint64(j) + np.uint64(0x9E3779B9)) & m
+    h ^= h >> np.uint64(16)
+    h = (h * np.uint64(0x85EBCA6B)) & m
+    h ^= h >> np.uint64(13)
+    h = (h * np.uint64(0xC2B2AE35)) & m
+    h ^= h >> np.uint64(16)
+    return h
+
+
+@njit(cache=True, parallel=True)
+def _ball_query(points, centres, r2, n_max, random, head, lo, hi, idx, counts):
+    """`pointops.ball_query` for centre k over the points lo[k]:hi[k] (the rest cannot be in its ball): counts[k]
+    = #{j : |p_j - c_k|^2 <= r2} (float64), idx[k] the listed indices (ascending, padded with the first; zeros
+    when none). random: overflow="random" (head = n_max + 4 sqrt(n_max) + 8, the Bernoulli headroom)."""
+    K = centres.shape[0]
+    for k in prange(K):
+        cx, cy, cz = centres[k, 0], centres[k, 1], centres[k, 2]
+        count = 0
+        for j in range(lo[k], hi[k]):
+            dx = np.float64(points[j, 0]) - cx
+            dy = np.float64(points[j, 1]) - cy
+            dz = np.float64(points[j, 2]) - cz
+            if dx * dx + dy * dy + dz * dz <= r2:
+                count += 1
+        counts[k] = count
+        if count == 0:
+            continue
+        inside = np.empty(count, dtype=np.int64)
+        at = 0
+        for j in range(lo[k], hi[k]):
+            dx = np.float64(points[j, 0]) - cx
+            dy = np.float64(points[j, 1]) - cy
+            dz = np.float64(points[j, 2]) - cz
+            if dx * dx + dy * dy + dz * dz <= r2:
+                inside[at] = j
+                at += 1
+        listed = count
+        if random and count > n_max:
+            limit = np.uint64(np.int64(min(head / count, 1.0) * 4294967296.0))
+            s = 0
+            for t in range(count):  # Bernoulli thinning by the point hash ...
+                if _hash32(inside[t]) < limit:
+                    inside[s] = inside[t]
+                    s += 1
+            e = max(s - n_max, 0)
+            listed = 0
+            for t in range(s):  # ... then the excess dropped evenly along the run
+                if (t + 1) * e // s == t * e // s:
+                    inside[listed] = inside[t]
+                    listed += 1
+        listed = min(listed, n_max)
+        for t in range(listed):
+            idx[k, t] = inside[t]
+        for t in range(listed, n_max):
+            idx[k, t] = inside[0]
+
+
 _LOCK = threading.Lock()
 
 
@@ -175,6 +240,7 @@ def _serialised(kernel):
 smallest_k = _serialised(_smallest_k)
 gather_max = _serialised(_gather_max)
 gripper_counts = _serialised(_gripper_counts)
+ball_query = _serialised(_ball_query)
 
 
 def warm_up() -> None:
@@ -182,6 +248,9 @@ def warm_up() -> None:
     if not AVAILABLE:
         return
     smallest_k(np.zeros((1, 2, 4), dtype=np.float32), 2)
+    one_index = np.zeros(1, np.int64)
+    ball_query(np.zeros((1, 3), np.float32), np.zeros((1, 3)), 1.0, 1, True, 13.0, one_index, one_index + 1,
+               np.zeros((1, 1), np.int64), np.zeros(1, np.int64))
     gather_max(np.zeros((1, 4, 2), dtype=np.float32), np.zeros((1, 2, 2), dtype=np.int64))
     one = np.ones(1)
     gripper_counts(np.zeros((1, 3)), np.array([0, 1], np.int64), np.ones(3, np.int64), np.zeros(3), 0.01,

@@ -15,6 +15,8 @@ from typing import Literal
 import numpy as np
 import torch
 
+from flexlog import compiled
+
 _M32 = 0xFFFFFFFF
 
 
@@ -193,7 +195,9 @@ def ball_query(points: torch.Tensor, centres: torch.Tensor, radius: float, n_max
     point is examined, O(K N). Measured on 2 cores, K = 48 centres on an 848 x 480 cloud (395k points): 15 ms at
     r = 0.05 m, 45 ms at 0.12 m (the cost follows the number of pairs found); on the same cloud thinned to 131k
     points 6 ms and 15 ms. A scipy cKDTree needs 33 ms just to be built on the 395k points (and answers in Python
-    lists), so it was not used.
+    lists), so it was not used. On CPU float32 points the compiled kernel (`flexlog.compiled`) gives the same
+    result in one pass per centre over its row range (48 balls on the thinned 131k cloud: about 5 ms instead of
+    9-11).
     """
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"ball_query: points must be (N, 3), got {tuple(points.shape)}")
@@ -210,6 +214,8 @@ def ball_query(points: torch.Tensor, centres: torch.Tensor, radius: float, n_max
     if K == 0 or N == 0:
         return (torch.zeros((K, n_max), dtype=torch.int64, device=device),
                 torch.zeros(K, dtype=torch.int64, device=device))
+    if device.type == "cpu" and points.dtype == torch.float32 and compiled.enabled():
+        return _ball_query_compiled(points, centres, float(radius), n_max, overflow)
     hit_k, hit_j, rank, counts = _ball_hits(points, centres, float(radius))
     # All (centre, point) pairs in the balls; one centre's pairs are contiguous, ascending in the point index, and
     # rank is the position inside that run.
@@ -240,6 +246,22 @@ def ball_query(points: torch.Tensor, centres: torch.Tensor, radius: float, n_max
     col = torch.arange(n_max, device=device)[None, :]
     idx = torch.where(col < n_listed[:, None], idx, idx[:, :1])
     return idx, counts
+
+
+def _ball_query_compiled(points: torch.Tensor, centres: torch.Tensor, radius: float, n_max: int, overflow: str):
+    """`ball_query` by the compiled kernel (the same result): each centre scans its row range in one pass."""
+    K, N = centres.shape[0], points.shape[0]
+    ranges = _row_ranges(points, centres, radius)
+    if ranges is None:
+        lo, hi = np.zeros(K, dtype=np.int64), np.full(K, N, dtype=np.int64)
+    else:
+        lo, hi = (np.ascontiguousarray(r.numpy(), dtype=np.int64) for r in ranges)
+    idx = np.zeros((K, n_max), dtype=np.int64)
+    counts = np.zeros(K, dtype=np.int64)
+    compiled.ball_query(np.ascontiguousarray(points.detach().numpy()), np.ascontiguousarray(
+        centres.detach().numpy(), dtype=np.float64), radius * radius, n_max, overflow == "random",
+        n_max + 4.0 * n_max**0.5 + 8.0, lo, hi, idx, counts)
+    return torch.from_numpy(idx), torch.from_numpy(counts)
 
 
 def _row_ranges(points: torch.Tensor, centres: torch.Tensor, radius: float):

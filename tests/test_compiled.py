@@ -39,6 +39,30 @@ def test_smallest_k_picks_the_k_smallest_of_each_row_lower_index_on_ties():
 
 
 @needs_numba
+@pytest.mark.parametrize("overflow", ["first", "random"])
+def test_ball_query_matches_the_plain_path_on_scattered_and_image_ordered_clouds(plain, overflow):
+    from flexlog.geometry import Intrinsics, depth_to_points
+    from flexlog.pointops import ball_query
+
+    rng = np.random.default_rng(8)
+    scattered = rng.uniform(-0.2, 0.2, (20000, 3)).astype(np.float32)
+    # A depth image's cloud (row-major: the row-range path) of a tilted plane with noise.
+    intrinsics = Intrinsics(160, 120, 150.0, 150.0, 80.0, 60.0)
+    v, u = np.mgrid[0:120, 0:160]
+    depth = (0.6 + 0.001 * v + 0.002 * rng.standard_normal((120, 160))).astype(np.float32)
+    image_cloud = depth_to_points(depth, intrinsics)[0]
+    for points in (scattered, image_cloud):
+        centres = points[rng.choice(len(points), 20, replace=False)].astype(np.float64)
+        for n_max in (30, 300, 5000):
+            args = (torch.from_numpy(points), torch.from_numpy(centres), 0.04, n_max, overflow)
+            idx, counts = ball_query(*args)
+            idx_plain, counts_plain = plain(ball_query, *args)
+            np.testing.assert_array_equal(counts.numpy(), counts_plain.numpy())
+            np.testing.assert_array_equal(idx.numpy(), idx_plain.numpy())
+        assert counts.min() > 30  # the overflow paths ran
+
+
+@needs_numba
 def test_gather_max_is_the_max_over_the_gathered_rows():
     rng = np.random.default_rng(1)
     g = rng.normal(size=(2, 30, 8)).astype(np.float32)
