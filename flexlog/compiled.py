@@ -1,4 +1,4 @@
-"""Compiled CPU kernels (numba) for the hot loops: the ball query of the regions, the k nearest neighbours and the
+"""Compiled CPU kernels (numba) for the hot loops: the depth image's back-projection, the ball query of the regions, the k nearest neighbours and the
 neighbour max-pool of the Local Grasp model, and the gripper-box point counts of `flexlog.gripper.check_grasps`.
 
 The optional fast backend of `flexlog.pointops` and `flexlog.gripper` (STYLE.md: every point op keeps its plain
@@ -34,6 +34,9 @@ except ImportError:  # pragma: no cover - exercised by FLEXLOG_COMPILED=0
         return (lambda f: f) if not args or not callable(args[0]) else args[0]
 
     prange = range
+
+
+_LOCK = threading.Lock()  # numba's workqueue pool must not be entered from two threads at once
 
 
 def enabled() -> bool:
@@ -161,6 +164,40 @@ def _gripper_counts(points, cell_start, dims, lo, size, R, t, hw, d, hh, f, b, p
 
 
 # ----------------------------------------------------------------------------------------------------------------
+# Depth image to points
+
+
+@njit(cache=True, parallel=True)
+def _backproject_valid(depth, x_factor, y_factor, offsets, points, pixels):
+    """Row v's valid pixels (finite depth > 0), left to right, go to points[offsets[v]:offsets[v + 1]] as
+    (x_factor[u] z, y_factor[v] z, z) float32 and to pixels as (u, v): `geometry.depth_to_points`' order."""
+    H, W = depth.shape
+    for v in prange(H):
+        at = offsets[v]
+        for u in range(W):
+            z = depth[v, u]
+            if np.isfinite(z) and z > 0:
+                points[at, 0] = x_factor[u] * z
+                points[at, 1] = y_factor[v] * z
+                points[at, 2] = z
+                pixels[at, 0] = u
+                pixels[at, 1] = v
+                at += 1
+
+
+def backproject_valid(depth: np.ndarray, x_factor: np.ndarray, y_factor: np.ndarray, row_counts: np.ndarray):
+    """(points (N, 3) float32, pixels (N, 2) int64) of the valid pixels of depth (H, W) float32, row-major;
+    row_counts: (H,) valid pixels per row; x_factor (W,), y_factor (H,) float32 (u - cx) / fx, (v - cy) / fy."""
+    offsets = np.zeros(len(row_counts) + 1, dtype=np.int64)
+    np.cumsum(row_counts, out=offsets[1:])
+    points = np.empty((int(offsets[-1]), 3), dtype=np.float32)
+    pixels = np.empty((int(offsets[-1]), 2), dtype=np.int64)
+    with _LOCK:
+        _backproject_valid(depth, x_factor, y_factor, offsets, points, pixels)
+    return points, pixels
+
+
+# ----------------------------------------------------------------------------------------------------------------
 # Ball query
 
 
@@ -225,9 +262,6 @@ def _ball_query(points, centres, r2, n_max, random, head, lo, hi, idx, counts):
             idx[k, t] = inside[0]
 
 
-_LOCK = threading.Lock()
-
-
 def _serialised(kernel):
     """The kernel behind a lock: numba's workqueue pool must not be entered from two threads at once."""
     @functools.wraps(kernel)
@@ -248,6 +282,8 @@ def warm_up() -> None:
     if not AVAILABLE:
         return
     smallest_k(np.zeros((1, 2, 4), dtype=np.float32), 2)
+    backproject_valid(np.ones((1, 1), np.float32), np.zeros(1, np.float32), np.zeros(1, np.float32),
+                      np.ones(1, np.int64))
     one_index = np.zeros(1, np.int64)
     ball_query(np.zeros((1, 3), np.float32), np.zeros((1, 3)), 1.0, 1, True, 13.0, one_index, one_index + 1,
                np.zeros((1, 1), np.int64), np.zeros(1, np.int64))

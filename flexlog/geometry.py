@@ -8,6 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flexlog import compiled
+
 
 class DepthError(ValueError):
     """The depth image is unusable (wrong shape, no valid pixel, ...)."""
@@ -82,15 +84,21 @@ def depth_to_points(depth: np.ndarray, intrinsics: Intrinsics) -> tuple[np.ndarr
     order. Raises DepthError when no pixel is valid.
     """
     depth = check_depth(depth, intrinsics)
-    v, u = np.nonzero(valid_depth_mask(depth))
-    if len(u) == 0:
+    valid = valid_depth_mask(depth)
+    row_counts = np.count_nonzero(valid, axis=1)
+    if row_counts.sum() == 0:
         raise DepthError("depth image has no valid pixel (all 0, NaN or inf)")
     # `backproject` in float32 with per-column / per-row factors: 3x faster, within 1e-7 m of it.
-    z = depth[v, u]
     k = intrinsics
+    x_factor = ((np.arange(k.width) - k.cx) / k.fx).astype(np.float32)
+    y_factor = ((np.arange(k.height) - k.cy) / k.fy).astype(np.float32)
+    if compiled.enabled():  # the same numbers in one pass (3x faster again)
+        return compiled.backproject_valid(np.ascontiguousarray(depth), x_factor, y_factor, row_counts)
+    v, u = np.nonzero(valid)
+    z = depth[v, u]
     points = np.empty((len(z), 3), dtype=np.float32)
-    points[:, 0] = ((np.arange(k.width) - k.cx) / k.fx).astype(np.float32)[u] * z
-    points[:, 1] = ((np.arange(k.height) - k.cy) / k.fy).astype(np.float32)[v] * z
+    points[:, 0] = x_factor[u] * z
+    points[:, 1] = y_factor[v] * z
     points[:, 2] = z
     return points, np.column_stack([u, v]).astype(np.int64)
 

@@ -63,6 +63,22 @@ def test_ball_query_matches_the_plain_path_on_scattered_and_image_ordered_clouds
 
 
 @needs_numba
+def test_depth_to_points_matches_the_plain_path(plain):
+    from flexlog.geometry import Intrinsics, depth_to_points
+
+    rng = np.random.default_rng(9)
+    depth = rng.uniform(0.3, 1.2, (60, 80)).astype(np.float32)
+    depth[rng.random((60, 80)) < 0.2] = 0.0
+    depth[3, 4], depth[5, 6], depth[7, 8], depth[20, :] = np.nan, np.inf, -1.0, 0.0
+    intrinsics = Intrinsics(80, 60, 70.0, 71.0, 39.5, 30.2)
+    points, pixels = depth_to_points(depth, intrinsics)
+    points_plain, pixels_plain = plain(depth_to_points, depth, intrinsics)
+    np.testing.assert_array_equal(points, points_plain)
+    np.testing.assert_array_equal(pixels, pixels_plain)
+    assert pixels.dtype == np.int64 and len(points) == np.count_nonzero(np.isfinite(depth) & (depth > 0))
+
+
+@needs_numba
 def test_gather_max_is_the_max_over_the_gathered_rows():
     rng = np.random.default_rng(1)
     g = rng.normal(size=(2, 30, 8)).astype(np.float32)
