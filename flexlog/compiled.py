@@ -1,5 +1,6 @@
-"""Compiled CPU kernels (numba) for the hot loops: the depth image's back-projection, the ball query of the regions, the k nearest neighbours and the
-neighbour max-pool of the Local Grasp model, and the gripper-box point counts of `flexlog.gripper.check_grasps`.
+"""Compiled CPU kernels (numba) for the hot loops: the depth image's back-projection, the ball query of the regions,
+the k nearest neighbours and the neighbour max-pool of the Local Grasp model, and the gripper-box point counts of
+`flexlog.gripper.check_grasps`.
 
 The optional fast backend of `flexlog.pointops` and `flexlog.gripper` (STYLE.md: every point op keeps its plain
 torch / numpy path, and these kernels give the same results). `AVAILABLE` is False when numba cannot be imported
