@@ -12,7 +12,7 @@ DATA ?= data/seen600
 TRAIN_OUT ?= runs/train
 WORKERS ?= 2
 
-.PHONY: setup demo station-demo test lint clean system-packages weights
+.PHONY: setup demo station-demo test lint clean system-packages weights ablation
 
 setup: system-packages $(STAMP)
 
@@ -47,6 +47,22 @@ weights: setup
 	$(PY) -m flexlog.data --out $(DATA) --scenes 600 --shard_size 10 --workers $(WORKERS)
 	$(PY) -m flexlog.train --data $(DATA) --out $(TRAIN_OUT) --config_file flexlog/weights/train.yaml
 	cp $(TRAIN_OUT)/log.pt $(TRAIN_OUT)/heatmap.pt flexlog/weights/
+
+# The model ablation (README "Model ablation"): four LoG encoders trained alike on a 200-scene set (2 epochs each),
+# then scored with the shipped heatmap network on held-out scenes. About 75 min on 2 cores; every step resumes.
+ABL_DATA ?= data/seen200
+ABL_OUT ?= runs/abl
+ABL_MODEL_default := {}
+ABL_MODEL_pointnet := {encoder: pointnet}
+ABL_MODEL_wider := {width: 64}
+ABL_MODEL_deeper := {blocks: 2}
+ablation: setup
+	$(PY) -m flexlog.data --out $(ABL_DATA) --scenes 200 --shard_size 10 --workers $(WORKERS)
+	$(foreach m,default pointnet wider deeper,$(PY) -m flexlog.train --data $(ABL_DATA) --out $(ABL_OUT)/$(m) \
+	  --config_file flexlog/weights/train.yaml --what log \
+	  --config_text "{log: {epochs: 2, shift_epochs: 1, model: $(ABL_MODEL_$(m))}}" &&) true
+	$(PY) -m experiments.benchmark_detection --out $(ABL_OUT)/report --scenes 10 --detectors \
+	  --ablation $(foreach m,default pointnet wider deeper,$(m)=$(ABL_OUT)/$(m)/log.pt)
 
 lint: setup
 	$(VENV)/bin/ruff check .
