@@ -125,8 +125,9 @@ def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: in
     detectors, weights = make_detectors(log_checkpoint, heatmap_checkpoint, k_regions, workspace, detectors, variants)
     if not detectors:
         raise ValueError("no detector to run: name at least one of --detectors or give --ablation")
-    held_out = "; ".join(check_held_out(path, range(seed_offset, seed_offset + scenes))
-                         for path in [log_checkpoint or SHIPPED_LOG] + [p for _, p in variants or []])
+    sentences = [check_held_out(path, range(seed_offset, seed_offset + scenes))
+                 for path in [log_checkpoint or SHIPPED_LOG] + [p for _, p in variants or []]]
+    held_out = "; ".join(dict.fromkeys(sentences))  # each distinct sentence once
     tallies = {(d.name, s): Tally() for d in detectors for s in splits}
     for split in splits:
         for i in range(scenes):
