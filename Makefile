@@ -49,7 +49,7 @@ weights: setup
 	cp $(TRAIN_OUT)/log.pt $(TRAIN_OUT)/heatmap.pt flexlog/weights/
 
 # The model ablation (README "Model ablation"): four LoG encoders trained alike on a 200-scene set (2 epochs each),
-# then scored with the shipped heatmap network on held-out scenes. About 75 min on 2 cores; every step resumes.
+# then scored with the shipped heatmap network on held-out scenes. About an hour on 2 cores; every step resumes.
 ABL_DATA ?= data/seen200
 ABL_OUT ?= runs/abl
 ABL_MODEL_default := {}
@@ -61,7 +61,7 @@ ablation: setup
 	$(foreach m,default pointnet wider deeper,$(PY) -m flexlog.train --data $(ABL_DATA) --out $(ABL_OUT)/$(m) \
 	  --config_file flexlog/weights/train.yaml --what log \
 	  --config_text "{log: {epochs: 2, shift_epochs: 1, model: $(ABL_MODEL_$(m))}}" &&) true
-	$(PY) -m experiments.benchmark_detection --out $(ABL_OUT)/report --scenes 10 --detectors \
+	$(PY) -m experiments.benchmark_detection --out $(ABL_OUT)/report --scenes 20 --detectors \
 	  --ablation $(foreach m,default pointnet wider deeper,$(m)=$(ABL_OUT)/$(m)/log.pt)
 
 lint: setup
