@@ -60,27 +60,22 @@ def _smallest_k(D, k):
         idx = np.empty(k, dtype=np.int64)
         for i in range(M):
             row = D[r, i]
-            for j in range(k):  # a sorted list of the first k, ascending
+            filled = 0  # vals[:filled]: the smallest so far, ascending
+            for j in range(N):
                 v = row[j]
-                t = j
+                if filled < k:
+                    t = filled
+                    filled += 1
+                elif v < vals[k - 1]:  # strictly smaller: on a tie the earlier (lower) index stays
+                    t = k - 1
+                else:
+                    continue
                 while t > 0 and vals[t - 1] > v:
                     vals[t] = vals[t - 1]
                     idx[t] = idx[t - 1]
                     t -= 1
                 vals[t] = v
                 idx[t] = j
-            worst = vals[k - 1]
-            for j in range(k, N):
-                v = row[j]
-                if v < worst:
-                    t = k - 1
-                    while t > 0 and vals[t - 1] > v:
-                        vals[t] = vals[t - 1]
-                        idx[t] = idx[t - 1]
-                        t -= 1
-                    vals[t] = v
-                    idx[t] = j
-                    worst = vals[k - 1]
             out[r, i, :] = idx
     return out
 
@@ -215,6 +210,15 @@ def _hash32(j):
     return h
 
 
+@njit(cache=True, inline="always")
+def _in_ball(points, j, cx, cy, cz, r2):
+    """|p_j - c|^2 <= r2, in float64."""
+    dx = np.float64(points[j, 0]) - cx
+    dy = np.float64(points[j, 1]) - cy
+    dz = np.float64(points[j, 2]) - cz
+    return dx * dx + dy * dy + dz * dz <= r2
+
+
 @njit(cache=True, parallel=True)
 def _ball_query(points, centres, r2, n_max, random, head, lo, hi, idx, counts):
     """`pointops.ball_query` for centre k over the points lo[k]:hi[k] (the rest cannot be in its ball): counts[k]
@@ -225,10 +229,7 @@ def _ball_query(points, centres, r2, n_max, random, head, lo, hi, idx, counts):
         cx, cy, cz = centres[k, 0], centres[k, 1], centres[k, 2]
         count = 0
         for j in range(lo[k], hi[k]):
-            dx = np.float64(points[j, 0]) - cx
-            dy = np.float64(points[j, 1]) - cy
-            dz = np.float64(points[j, 2]) - cz
-            if dx * dx + dy * dy + dz * dz <= r2:
+            if _in_ball(points, j, cx, cy, cz, r2):
                 count += 1
         counts[k] = count
         if count == 0:
@@ -236,10 +237,7 @@ def _ball_query(points, centres, r2, n_max, random, head, lo, hi, idx, counts):
         inside = np.empty(count, dtype=np.int64)
         at = 0
         for j in range(lo[k], hi[k]):
-            dx = np.float64(points[j, 0]) - cx
-            dy = np.float64(points[j, 1]) - cy
-            dz = np.float64(points[j, 2]) - cz
-            if dx * dx + dy * dy + dz * dz <= r2:
+            if _in_ball(points, j, cx, cy, cz, r2):
                 inside[at] = j
                 at += 1
         listed = count
