@@ -160,7 +160,8 @@ class PointChecker:
         self.points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         self.gripper = gripper or GripperModel()
         self.chunk = max(int(chunk), 1)
-        self._index = None
+        self._grid = None  # the compiled path's index, built on first use
+        self._cells = None  # the plain path's
 
     def check(self, grasps: GraspSet, min_between: int = 10, between_margin: float = 0.0) -> GripperCheck:
         k = len(grasps)
@@ -170,17 +171,17 @@ class PointChecker:
             if compiled.enabled():
                 self._count_compiled(grasps, float(between_margin), n_between, n_colliding)
             else:
-                if self._index is None:
+                if self._cells is None:
                     cells = _Cells(self.points, _CELL_SIZE)
-                    self._index = (cells, cKDTree(cells.centroid))
-                _count(*self._index, grasps, self.gripper, float(between_margin), self.chunk, n_between,
+                    self._cells = (cells, cKDTree(cells.centroid))
+                _count(*self._cells, grasps, self.gripper, float(between_margin), self.chunk, n_between,
                        n_colliding)
         return GripperCheck(n_colliding > 0, n_between < min_between, n_between, n_colliding)
 
     def _count_compiled(self, grasps: GraspSet, margin: float, n_between: np.ndarray, n_colliding: np.ndarray):
-        if self._index is None:
-            self._index = _grid(self.points)
-        points, start, dims, lo, size = self._index
+        if self._grid is None:
+            self._grid = _grid(self.points)
+        points, start, dims, lo, size = self._grid
         g = self.gripper
         hw = np.clip(grasps.width, 0.0, g.max_width) / 2
         compiled.gripper_counts(points, start, dims, lo, size, np.ascontiguousarray(grasps.R),
