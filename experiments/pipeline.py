@@ -124,6 +124,7 @@ def build_pipeline(config: PipelineConfig, meshcat: Meshcat | None = None, scene
         source = builder.AddNamedSystem("guidance", ConstantValueSource(AbstractValue.Make(request)))
         builder.Connect(source.get_output_port(), flexlog.GetInputPort("guidance"))
     builder.Connect(flexlog.GetOutputPort("grasps_W"), controller.GetInputPort("grasps_W"))
+    builder.Connect(flexlog.GetOutputPort("detection_reason"), controller.GetInputPort("detection_reason"))
     builder.Connect(station.GetOutputPort(f"{cam}.depth_image"), controller.GetInputPort("depth_image"))
     builder.Connect(station.GetOutputPort(f"{cam}.X_WC"), controller.GetInputPort("X_WC"))
     builder.Connect(station.GetOutputPort("ur5e.state_estimated"), controller.GetInputPort("ur5e.state"))

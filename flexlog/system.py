@@ -31,7 +31,9 @@ class FlexLoGSystem(LeafSystem):
       @input_port{rgb_image} (optional ImageRgba8U, passed to an RGB-D heatmap network),
       @output_port{grasps_W} (abstract GraspSet, world frame, ranked by score),
       @output_port{grasp_heatmap} (ImageDepth32F holding scores in [0, 1]: for uniform/heatmap guidance the best
-        local score per region spliced into the image, else zeros)}
+        local score per region spliced into the image, else zeros),
+      @output_port{detection_reason} (abstract str: why the detection found no grasp, "" otherwise; from the
+        detector's `last.reason`, "" for a detector without one)}
     """
 
     def __init__(self, detector, intrinsics: Intrinsics, seed: int = 0):
@@ -52,6 +54,8 @@ class FlexLoGSystem(LeafSystem):
                                        self._CalcGrasps, prerequisites_of_calc={self._detection.ticket()})
         self.DeclareAbstractOutputPort("grasp_heatmap", lambda: Value(ImageDepth32F(w, h)), self._CalcHeatmap,
                                        prerequisites_of_calc={self._detection.ticket()})
+        self.DeclareAbstractOutputPort("detection_reason", lambda: AbstractValue.Make(""), self._CalcReason,
+                                       prerequisites_of_calc={self._detection.ticket()})
 
     def _CalcDetection(self, context, value):
         depth = np.array(self._depth_port.Eval(context).data, copy=False)[:, :, 0]
@@ -67,6 +71,9 @@ class FlexLoGSystem(LeafSystem):
 
     def _CalcGrasps(self, context, output):
         output.set_value(self._detection.Eval(context)[0])
+
+    def _CalcReason(self, context, output):
+        output.set_value(self._detection.Eval(context)[1].reason)
 
     def _CalcHeatmap(self, context, output):
         detection: Detection = self._detection.Eval(context)[1]

@@ -227,6 +227,8 @@ class PickAndPlaceController(LeafSystem):
       @input_port{grasps_W} (abstract GraspSet, world frame, ranked),
       @input_port{depth_image} (ImageDepth32F, for obstacles from the observed cloud),
       @input_port{X_WC} (abstract RigidTransform),
+      @input_port{detection_reason} (optional abstract str: the detector's reason when it found no grasp; it
+        completes the attempt's "no grasp found"),
       @output_port{ur5e.position} (6), @output_port{gripper.position} (1), @output_port{gripper.force_limit} (1),
       @output_port{attempts} (abstract list[AttemptReport]), @output_port{done} (1: 1 when finished)}
     """
@@ -244,6 +246,7 @@ class PickAndPlaceController(LeafSystem):
         self._depth = self.DeclareAbstractInputPort(
             "depth_image", Value(ImageDepth32F(intrinsics.width, intrinsics.height)))
         self._X_WC = self.DeclareAbstractInputPort("X_WC", Value(RigidTransform()))
+        self._detection_reason = self.DeclareAbstractInputPort("detection_reason", AbstractValue.Make(""))
         self._mode = self.DeclareAbstractState(AbstractValue.Make(_Mode(q_hold=self._q_home.copy())))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._Update)
         self.DeclareVectorOutputPort("ur5e.position", 6, self._CalcArm, prerequisites_of_calc={
@@ -385,7 +388,11 @@ class PickAndPlaceController(LeafSystem):
         mode.points, mode.obstacles = points_W, obstacles
         scene = PlanningScene.build(self._scenario, obstacles, cfg.collision.voxel, config=cfg.collision)
         selection = select_and_plan(grasps, q_now, scene, points_W, cfg)
-        mode.current = AttemptReport(attempt=mode.attempt, outcome="", reason=selection.reason,
+        reason = selection.reason
+        if len(grasps) == 0 and self._detection_reason.HasValue(context):
+            why = self._detection_reason.Eval(context)
+            reason = f"{reason}: {why}" if why else reason
+        mode.current = AttemptReport(attempt=mode.attempt, outcome="", reason=reason,
                                      planning_time=selection.planning_time, detection_time=detection_time,
                                      start_time=t, candidates_tried=selection.tried)
         mode.plan = selection.plan

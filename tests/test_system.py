@@ -13,7 +13,7 @@ from rendered import rendered_view
 from flexlog.detector import FlexLoG
 from flexlog.geometry import Intrinsics
 from flexlog.grasp import GraspSet
-from flexlog.guidance import Mask, Uniform
+from flexlog.guidance import Click, Mask, Uniform
 from flexlog.model import LocalGraspModel, LoGConfig
 from flexlog.system import FlexLoGSystem
 from station.drive import drive_station
@@ -46,6 +46,14 @@ def test_fixed_inputs_give_world_frame_grasps_and_a_heatmap(detector):
     system.GetInputPort("guidance").FixValue(context, AbstractValue.Make(Mask(view.label == target.label)))
     on_target = system.GetOutputPort("grasps_W").Eval(context)
     assert 0 < len(on_target) <= len(grasps) + 100
+    assert system.GetOutputPort("detection_reason").Eval(context) == ""
+    # A click where the camera sees nothing: no grasp, and the detector's reason on its port.
+    invalid = ImageDepth32F(intrinsics.width, intrinsics.height)
+    invalid.mutable_data[:, :, 0] = np.where(np.arange(intrinsics.width) < 100, 0.0, view.depth)
+    system.GetInputPort("depth_image").FixValue(context, invalid)
+    system.GetInputPort("guidance").FixValue(context, AbstractValue.Make(Click(((10, 10),))))
+    assert len(system.GetOutputPort("grasps_W").Eval(context)) == 0
+    assert system.GetOutputPort("detection_reason").Eval(context).startswith("no valid depth within 24 px")
 
 
 def test_wired_to_the_station_camera(detector):
