@@ -49,7 +49,8 @@ weights: setup
 	cp $(TRAIN_OUT)/log.pt $(TRAIN_OUT)/heatmap.pt flexlog/weights/
 
 # The model ablation (README "Model ablation"): four LoG encoders trained alike on a 200-scene set (2 epochs each),
-# then scored with the shipped heatmap network on held-out scenes. About an hour on 2 cores; every step resumes.
+# then scored with the shipped heatmap network on held-out scenes. The steps measured here add up to about an hour
+# on 2 cores (the target itself was not run end to end); every step resumes.
 ABL_DATA ?= data/seen200
 ABL_OUT ?= runs/abl
 ABL_MODEL_default := {}

@@ -2,7 +2,7 @@
 
     python -m experiments.benchmark_detection --out runs/benchmark_detection --scenes 30 \
         [--log_checkpoint path/to/log.pt] [--heatmap_checkpoint path/to/heatmap.pt]
-    python -m experiments.benchmark_detection --out runs/ablation --scenes 10 --detectors \
+    python -m experiments.benchmark_detection --out runs/ablation --scenes 20 --detectors \
         --ablation default=runs/abl/default/log.pt pointnet=runs/abl/pointnet/log.pt   # the model ablation
 
 For each object split and each held-out seed: pour `--objects` objects of that split onto the table, settle,

@@ -5,8 +5,8 @@ the k nearest neighbours and the neighbour max-pool of the Local Grasp model, an
 The optional fast backend of `flexlog.pointops` and `flexlog.gripper` (STYLE.md: every point op keeps its plain
 torch / numpy path, and these kernels give the same results). `AVAILABLE` is False when numba cannot be imported
 or when the environment variable FLEXLOG_COMPILED=0 turns the kernels off; callers then take the plain path.
-Kernels compile on first use and cache the machine code next to this file (`cache=True`: a few seconds once per
-machine, then about 0.1 s per process to load).
+Kernels compile on first use and cache the machine code next to this file (`cache=True`: `warm_up()` took 6.3 s
+the first time on this machine, then 0.45-0.48 s per process, numba's import included).
 
 Each kernel states what it returns in the terms of its plain twin; the tests compare the two on random inputs.
 """

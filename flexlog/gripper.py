@@ -22,7 +22,8 @@ axis-aligned box around its gripper. The plain numpy path bins the points into s
 centroids returns the cells near each grasp (a ball around the gripper's extent), cells that cannot touch the boxes
 are dropped in G, and only the points of the remaining cells are transformed into G and tested, in chunks of at most
 `chunk` point-grasp pairs. Both count the same points (tests/test_compiled.py); the compiled one is 5-8x faster
-(300 grasps against 20k-60k points). `PointChecker` indexes the points once for many grasp sets.
+(500 random grasps against 60k points: 17 ms against 83-136 ms). `PointChecker` indexes the points once for many
+grasp sets.
 """
 
 from dataclasses import dataclass

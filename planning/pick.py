@@ -22,7 +22,7 @@ from pydrake.trajectories import PiecewisePolynomial
 
 from flexlog.geometry import Intrinsics
 from flexlog.grasp import GraspSet
-from flexlog.gripper import check_grasps, collides_with_plane
+from flexlog.gripper import PointChecker, collides_with_plane
 from planning.collision import CollisionConfig, PlanningScene, obstacle_boxes, points_from_depth
 from planning.ik import X_G_FLIP, solve_grasp, solve_tool_pose
 from planning.ompl_planner import PlannerConfig, plan
@@ -118,17 +118,17 @@ def first_valid_configuration(X_WG: np.ndarray, depth: float, q_ref: np.ndarray,
     return None
 
 
-def _sweep_collides(grasps_W: GraspSet, i: int, points_W: np.ndarray, direction: np.ndarray, distance: float,
+def _sweep_collides(grasps_W: GraspSet, i: int, points: PointChecker, direction: np.ndarray, distance: float,
                     min_points: int = 1, step: float = 0.01) -> bool:
     """Whether the gripper boxes of grasp i, moved from the grasp along `direction` up to `distance`, hold at
-    least `min_points` observed points at some step (points between the jaws are the target, not a collision) or
-    reach below the table top."""
+    least `min_points` of the observed `points` (indexed once per selection) at some step (points between the
+    jaws are the target, not a collision) or reach below the table top."""
     offsets = np.arange(0.0, distance + 1e-9, step)
     sweep = grasps_W.take(np.full(len(offsets), i))
     sweep.t = sweep.t + offsets[:, None] * direction
     if collides_with_plane(sweep, np.zeros(3), np.array([0.0, 0.0, 1.0])).any():
         return True
-    return bool((check_grasps(points_W, sweep, min_between=0).n_colliding >= min_points).any())
+    return bool((points.check(sweep, min_between=0).n_colliding >= min_points).any())
 
 
 def select_and_plan(grasps_W: GraspSet, q_now: np.ndarray, scene: PlanningScene, points_W: np.ndarray,
@@ -145,7 +145,7 @@ def select_and_plan(grasps_W: GraspSet, q_now: np.ndarray, scene: PlanningScene,
 
     n = min(config.max_candidates, len(grasps_W))
     points_W = np.asarray(points_W, dtype=float).reshape(-1, 3)
-    above_table = points_W[points_W[:, 2] >= config.table_band]
+    above_table = PointChecker(points_W[points_W[:, 2] >= config.table_band])
     for i in range(n):
         X_WG = grasps_W.X[i]
         depth = float(grasps_W.depth[i])

@@ -55,7 +55,7 @@ the image (step 2), where grasps come from above: top-down, or turned from it ab
 9. Score = antipodal^2 x support x ((1 - approach_weight) + approach_weight cos(tilt)), in (0, 1].
 10. Collisions, with the GraspNet gripper boxes of `flexlog.gripper`: every candidate against the table plane
    (exact), then, lazily inside the NMS walk (in score order: a candidate suppressed before its turn is never
-   checked): against the voxels off the table, boxes grown by `collision_clearance` (`check_grasps`;
+   checked): against the voxels off the table, boxes grown by `collision_clearance` (`PointChecker`;
    also rejects grasps with fewer than `min_points_between` voxels between the fingers), and each grasp that
    would be kept against every observed pixel off the table in the raw depth image under it (table pixels scatter
    around the plane by the sensor noise: the plane test stands for them). With target-oriented guidance, only
@@ -76,7 +76,7 @@ from scipy import ndimage
 
 from flexlog.geometry import DepthError, Intrinsics, check_depth, project, valid_depth_mask
 from flexlog.grasp import DEFAULT_HEIGHT, GraspSet, nms_checked
-from flexlog.gripper import GripperModel, check_grasps, collides_with_plane, gripper_boxes
+from flexlog.gripper import GripperModel, PointChecker, collides_with_plane, gripper_boxes
 from flexlog.guidance import GuidanceRequest, Heatmap, Uniform, select_centres
 from flexlog.pointops import fit_support_plane
 
@@ -271,6 +271,7 @@ class AntipodalDetector:
         observed = _ObservedPoints(raw, valid & ~scene.table_pixels(raw, cfg), intrinsics)
         voxel_free = np.zeros(len(grasps), dtype=bool)
         checked = np.zeros(len(grasps), dtype=bool)
+        voxel_checker = PointChecker(voxels, self._grown_gripper())  # indexed once for every block
 
         def collision_free(candidates: GraspSet, j: int) -> bool:
             """The voxel check (for a block of candidates from j on, in score order), then the exact one."""
@@ -279,7 +280,7 @@ class AntipodalDetector:
             if not checked[j]:
                 block = np.arange(j, min(j + _CHECK_BLOCK, len(candidates)))
                 block = block[~checked[block]]
-                voxel_free[block] = self._voxel_free(voxels, candidates.take(block))
+                voxel_free[block] = self._voxel_free(voxel_checker, candidates.take(block))
                 checked[block] = True
             free = bool(voxel_free[j]) and observed.free(candidates, j, self.gripper)
             check_time += time.perf_counter() - tic
@@ -292,17 +293,22 @@ class AntipodalDetector:
         return finish(grasps, "" if len(grasps) or max_grasps == 0 else
                       "every candidate collides with the observed points or is empty")
 
-    def _voxel_free(self, points: np.ndarray, grasps: GraspSet) -> np.ndarray:
-        """(K,) bool: no voxel point in the gripper boxes grown by `collision_clearance`, fingertips shortened by
-        half a voxel, and not empty. (At an object's foot a voxel mixes side and table points and its centroid
-        stands off the side face: the fingertips there are left to the exact pixel check.)"""
+    def _grown_gripper(self) -> GripperModel:
+        """The gripper with fingers and palm grown by `collision_clearance` (the voxel check's boxes)."""
         cfg, g = self.config, self.gripper
-        grown = dataclasses.replace(g, finger_width=g.finger_width + cfg.collision_clearance,
-                                    palm_depth=g.palm_depth + cfg.collision_clearance)
+        return dataclasses.replace(g, finger_width=g.finger_width + cfg.collision_clearance,
+                                   palm_depth=g.palm_depth + cfg.collision_clearance)
+
+    def _voxel_free(self, voxels: PointChecker, grasps: GraspSet) -> np.ndarray:
+        """(K,) bool: no voxel point in the gripper boxes grown by `collision_clearance` (`voxels` holds the
+        voxels and the grown gripper), fingertips shortened by half a voxel, and not empty. (At an object's foot a
+        voxel mixes side and table points and its centroid stands off the side face: the fingertips there are left
+        to the exact pixel check.)"""
+        cfg = self.config
         padded = grasps.take(np.arange(len(grasps)))
         padded.depth = grasps.depth - cfg.voxel / 2
         padded.height = grasps.height + 2 * cfg.collision_clearance
-        check = check_grasps(points, padded, grown, min_between=cfg.min_points_between)
+        check = voxels.check(padded, min_between=cfg.min_points_between)
         return ~check.collides & ~check.empty
 
     @staticmethod
