@@ -1,12 +1,15 @@
 """The scripted user of the Click-and-Grasp setting: a Drake block that clicks a pixel on one visible object.
 
 Before each attempt, once the arm is back at home (so it hides nothing), the user picks one of the objects it can
-see in the camera's label image (at least `min_pixels` pixels, seeded draw) that is still to be picked (with
-`clickable`, a test of the object's world position, e.g. "on the table": an object already in the bin is visible
-but nobody asks for it again) and clicks its "graspable part": the
-pixel of that object's visible mask farthest from the mask's border (the arg-max of the distance transform), the
-point a person aims at. The click is the detector's guidance (`Click`). The user is part of the experiment, not of
-the robot: it reads the label image (ground truth) only to play the person; the robot still sees only the click.
+see in the camera's label image that is still to be picked (with `clickable`, a test of the object's world
+position, e.g. "on the table": an object already in the bin is visible but nobody asks for it again): a seeded draw
+among those with at least `min_pixels` visible pixels; when none is that visible, the most visible one with at
+least `min_visible` pixels (a person still clicks a half-hidden object when nothing else is left); when none is
+visible at all, nothing (label -1: the trial ends the scene, as nobody could name a target). It clicks the
+object's "graspable part": the pixel of its visible mask farthest from the mask's border (the arg-max of the
+distance transform), the point a person aims at. The click is the detector's guidance (`Click`). The user is part
+of the experiment, not of the robot: it reads the label image (ground truth) only to play the person; the robot
+still sees only the click.
 
 @system{ScriptedClicker,
   @input_port{label_image} (ImageLabel16I of the camera),
@@ -33,8 +36,9 @@ from flexlog.guidance import Click
 class ClickState:
     attempt: int = -1  # the attempt this click is for (-1: none yet)
     label: int = -1  # the clicked body's label (int(body.index())), -1 when nothing was visible
-    pixel: tuple[int, int] = (0, 0)  # (u, v)
+    pixel: tuple[int, int] = (0, 0)  # (u, v); (0, 0) with label -1
     history: tuple = ()  # ((attempt, label, u, v), ...) of every click so far
+    visible_pixels: int = 0  # how many pixels of the clicked object were visible
 
 
 def graspable_pixel(mask: np.ndarray) -> tuple[int, int]:
@@ -46,8 +50,12 @@ def graspable_pixel(mask: np.ndarray) -> tuple[int, int]:
 
 class ScriptedClicker(LeafSystem):
     def __init__(self, width: int, height: int, object_labels: list[int], q_home, seed: int = 0,
-                 min_pixels: int = 200, home_tolerance: float = 0.02, period: float = 0.05, clickable=None):
+                 min_pixels: int = 200, home_tolerance: float = 0.02, period: float = 0.05, clickable=None,
+                 min_visible: int = 20):
         super().__init__()
+        if not 1 <= int(min_visible) <= int(min_pixels):
+            raise ValueError(f"ScriptedClicker: need 1 <= min_visible <= min_pixels, got {min_visible}, {min_pixels}")
+        self._min_visible = int(min_visible)
         self._clickable = clickable
         self._labels = [int(v) for v in object_labels]
         self._q_home = np.asarray(q_home, dtype=float)
@@ -81,17 +89,22 @@ class ScriptedClicker(LeafSystem):
         if np.max(np.abs(q - self._q_home)) > self._tolerance:
             return  # wait until the arm is home and hides nothing
         label_image = np.asarray(self._label_port.Eval(context).data)[:, :, 0]
-        visible = [lab for lab in self._labels if np.count_nonzero(label_image == lab) >= self._min_pixels]
+        counts = {lab: int(np.count_nonzero(label_image == lab)) for lab in self._labels}
+        visible = [lab for lab in self._labels if counts[lab] >= self._min_visible]
         if self._clickable is not None:
             poses = self._poses_port.Eval(context)
             visible = [lab for lab in visible if self._clickable(np.asarray(poses[lab].translation()))]
+        preferred = [lab for lab in visible if counts[lab] >= self._min_pixels]
         rng = np.random.default_rng([self._seed, attempt, 5151])
-        if visible:
-            label = visible[int(rng.integers(len(visible)))]
-            pixel = graspable_pixel(label_image == label)
+        if preferred:
+            label = preferred[int(rng.integers(len(preferred)))]
+        elif visible:
+            label = max(visible, key=lambda lab: (counts[lab], -lab))  # the most visible; ties: the lower label
         else:
-            label, pixel = -1, (0, 0)
-        new = ClickState(attempt, label, pixel, current.history + ((attempt, label, pixel[0], pixel[1]),))
+            label = -1
+        pixel = graspable_pixel(label_image == label) if label >= 0 else (0, 0)
+        new = ClickState(attempt, label, pixel, current.history + ((attempt, label, pixel[0], pixel[1]),),
+                         counts.get(label, 0))
         state.get_mutable_abstract_state(self._state).set_value(dataclasses.replace(new))
 
     def _CalcGuidance(self, context, output):

@@ -11,9 +11,11 @@ robot then perceives, picks and drops into the bin again and again. The scene en
 table, after `max_failures_in_a_row` (3) failures in a row, or after ceil(attempts_factor x objects) attempts
 (1.5 x). An attempt succeeds when the object it grasped ends in the bin; in `click`, a scripted user
 (`experiments.clicker`) clicks the graspable part of a random visible object before each attempt, the click is
-the detector's guidance, and only that object in the bin counts. Every attempt records why it failed (the
-controller's reason: no grasp found, IK / planning failed, empty grasp, slipped; or the judge's: object dropped
-outside the bin, wrong object) and which objects it knocked off the table.
+the detector's guidance, and only that object in the bin counts; a `click` scene also ends when objects are left
+on the table but the user can see none of them ("nothing left to click": no attempt is charged for it). Every
+attempt records why it failed (the controller's reason: no grasp found, IK / planning failed, empty grasp,
+slipped; or the judge's: object dropped outside the bin, wrong object) and which objects it knocked off the
+table.
 
 Ground truth (object poses, the label image for the scripted user) serves the judge and the user only; the robot
 sees the depth image, the camera pose, its joint state and the static environment.
@@ -363,6 +365,8 @@ def _simulate(config, job, scene_dir: Path, base: dict, records: list, emit, use
                 stop = f"attempt limit ({max_attempts})"
             if stop:
                 break
+        if not stop and clicker is not None and judged == len(reports):
+            stop = nothing_to_click(clicker.state(clicker.GetMyContextFromRoot(context)), judged, before)
         if not stop and t >= config.max_scene_time:
             stop = f"simulated time limit ({config.max_scene_time:.0f} s)"
     sim_wall = time.perf_counter() - sim_wall
@@ -381,6 +385,17 @@ def _simulate(config, job, scene_dir: Path, base: dict, records: list, emit, use
             "cleared": not any(s == "table" for s in final.values()), "stop": stop,
             "sim_time": round(t, 2), "settle_s": round(settle_s, 2), "sim_wall_s": round(sim_wall, 2),
             "object_names": names, "files": {k: os.path.relpath(v, scene_dir.parent.parent) for k, v in files.items()}}
+
+
+def nothing_to_click(click, judged: int, states: dict[str, str]) -> str:
+    """The stop reason of a Click-and-Grasp scene whose scripted user, asked for the next attempt (number `judged`),
+    saw no object left to click (`ClickState.label` -1), or "" when it clicked one or has not been asked yet. The
+    scene then ends without charging the robot an attempt it was given no target for; the objects still on the
+    table (`states`: name -> table / bin / off) leave it uncleared."""
+    if click.attempt != judged or click.label >= 0:
+        return ""
+    left = sum(s == "table" for s in states.values())
+    return f"nothing left to click ({left} object{'s' * (left != 1)} on the table, none visible)"
 
 
 def _robot_bodies_to_watch(plant, station_parts) -> dict[int, str]:

@@ -188,3 +188,50 @@ def test_scripted_user_clicks_only_objects_still_on_the_table():
         picks[clickable is None] = chosen
     assert picks[True] == {1, 2}  # without the test, the object in the bin is clicked too
     assert picks[False] == {2}
+
+
+def _click_once(labels: np.ndarray, object_labels, seed: int = 0, **kwargs):
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.sensors import ImageLabel16I
+
+    from experiments.clicker import ScriptedClicker
+    from station.scenario import UR5E_HOME
+
+    H, W = labels.shape
+    image = ImageLabel16I(W, H)
+    np.asarray(image.mutable_data)[:, :, 0] = labels
+    clicker = ScriptedClicker(W, H, object_labels=object_labels, q_home=UR5E_HOME, seed=seed, **kwargs)
+    context = clicker.CreateDefaultContext()
+    clicker.GetInputPort("label_image").FixValue(context, image)
+    clicker.GetInputPort("attempts").FixValue(context, [])
+    clicker.GetInputPort("ur5e.state").FixValue(context, np.r_[UR5E_HOME, np.zeros(6)])
+    Simulator(clicker, context).AdvanceTo(0.1)
+    return clicker.state(context)
+
+
+def test_scripted_user_clicks_the_most_visible_object_when_none_is_clearly_visible():
+    labels = np.zeros((48, 64), dtype=np.int16)
+    labels[2:8, 2:8] = 1  # 36 px
+    labels[20:27, 30:37] = 2  # 49 px
+    labels[40:43, 50:53] = 3  # 9 px: below min_visible
+    for seed in range(4):
+        state = _click_once(labels, [1, 2, 3], seed, min_pixels=200, min_visible=20)
+        assert (state.label, state.visible_pixels) == (2, 49)
+        u, v = state.pixel
+        assert labels[v, u] == 2 and (u, v) == (33, 23)  # the mask's centre: farthest from its border
+    # Nothing visible enough: no target (label -1), which ends a trial scene instead of a click at (0, 0).
+    state = _click_once(labels, [3], min_pixels=200, min_visible=20)
+    assert (state.label, state.pixel, state.visible_pixels) == (-1, (0, 0), 0)
+    with pytest.raises(ValueError, match="min_visible"):
+        _click_once(labels, [1], min_pixels=10, min_visible=20)
+
+
+def test_a_click_scene_ends_when_nothing_is_left_to_click():
+    from experiments.clicker import ClickState
+
+    states = {"00:a": "bin", "01:b": "table", "02:c": "table"}
+    assert trials.nothing_to_click(ClickState(attempt=3, label=-1), 3, states) == \
+        "nothing left to click (2 objects on the table, none visible)"
+    assert trials.nothing_to_click(ClickState(attempt=3, label=7), 3, states) == ""  # a target was clicked
+    assert trials.nothing_to_click(ClickState(attempt=2, label=-1), 3, states) == ""  # not yet asked for attempt 3
+    assert trials.nothing_to_click(ClickState(), 0, states) == ""  # the first click is not made yet
