@@ -9,6 +9,8 @@ Anchors start at the bin centres of `linspace(-1, 1, n + 1) * pi/2` and are made
 training epochs by `AnchorShifter` (damped 1-D Lloyd steps on the matched ground-truth angles, FLEXLOG_SPEC.md).
 """
 
+import math
+
 import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
@@ -188,14 +190,18 @@ def rotations_from_angles_torch(theta: torch.Tensor, gamma: torch.Tensor, beta: 
 
 
 def anchor_targets(label_R: torch.Tensor, label_offset: torch.Tensor, label_count: torch.Tensor,
-                   theta: torch.Tensor, anchors_gamma: torch.Tensor, anchors_beta: torch.Tensor):
+                   theta: torch.Tensor, anchors_gamma: torch.Tensor, anchors_beta: torch.Tensor,
+                   sigma_deg: float = 0.0):
     """Soft anchor labels, offsets and positive masks of K regions for the current anchors, from their label sets
     (`flexlog.data.regional.RegionLabelSets`): the torch twin of `soft_anchor_labels` plus the nearest-label offsets.
 
     label_R (K, M, 3, 3), label_offset (K, M, 3), label_count (K,) (labels m >= count are ignored), theta (K,).
-    Returns anchor_soft (K, A), offset (K, A, 3), offset_mask (K, A) (soft >= POSITIVE_THRESHOLD); regions with
-    count 0 get 0, 0, False. Uses |<q_A, q_G>| = sqrt((1 + tr(A^T G)) / 4), the same similarity as the quaternion
-    form."""
+    Returns anchor_soft (K, A), offset (K, A, 3), offset_mask (K, A) (similarity >= POSITIVE_THRESHOLD); regions
+    with count 0 get 0, 0, False. Uses |<q_A, q_G>| = sqrt((1 + tr(A^T G)) / 4), the same similarity as the
+    quaternion form. sigma_deg > 0 replaces the soft label cos(angle / 2) of the closest ground truth (0.975 one
+    anchor step, about 25 deg, away: hardly a preference among neighbouring anchors) by a Gaussian of that angle,
+    exp(-angle^2 / (2 sigma^2)) (0.12 at 25 deg for sigma 12 deg); the offsets and the positive mask stay those of
+    the similarity."""
     ag, ab = anchors_gamma.reshape(-1), anchors_beta.reshape(-1)
     gamma = ag.repeat(len(ab))  # flat index gamma_idx + n_gamma * beta_idx
     beta = ab.repeat_interleave(len(ag))
@@ -208,10 +214,17 @@ def anchor_targets(label_R: torch.Tensor, label_offset: torch.Tensor, label_coun
     similarity = torch.sqrt(((1.0 + torch.maximum(trace, trace_sym)) / 4.0).clamp(0.0, 1.0))
     present = torch.arange(label_R.shape[1], device=label_R.device)[None] < label_count.reshape(-1, 1)
     similarity = similarity.masked_fill(~present[:, None, :], -1.0)
-    soft, nearest = similarity.max(dim=-1)  # (K, A)
-    soft = soft.clamp(min=0.0)
+    similarity, nearest = similarity.max(dim=-1)  # (K, A)
+    similarity = similarity.clamp(min=0.0)
     offset = torch.gather(label_offset, 1, nearest[..., None].expand(-1, -1, 3))
     has = (label_count > 0)[:, None]
-    soft = torch.where(has, soft, torch.zeros_like(soft))
+    similarity = torch.where(has, similarity, torch.zeros_like(similarity))
     offset = torch.where(has[..., None], offset, torch.zeros_like(offset))
-    return soft, offset, soft >= POSITIVE_THRESHOLD
+    positive = similarity >= POSITIVE_THRESHOLD
+    if sigma_deg > 0:
+        angle = 2.0 * torch.acos(similarity.clamp(max=1.0))  # rad; pi where there is no label
+        soft = torch.exp(-0.5 * (angle / math.radians(sigma_deg)) ** 2)
+        soft = torch.where(has, soft, torch.zeros_like(soft))
+    else:
+        soft = similarity
+    return soft, offset, positive

@@ -32,7 +32,7 @@ import torch
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
 from flexlog.anchors import AnchorShifter, anchor_targets
-from flexlog.checkpoint import atomic_torch_save, save_log
+from flexlog.checkpoint import atomic_torch_save, load_log, save_log
 from flexlog.heatmap_net import HeatmapConfig, HeatmapNet, heatmap_loss, save_heatmap
 from flexlog.loss import LOSS_TERMS, LoGLoss, LoGTargets, LossWeights
 from flexlog.model import LocalGraspModel, LoGConfig
@@ -55,7 +55,10 @@ class LoGTraining:
     max_train_regions: use at most this many training regions (0 = all; a seeded subset);
     mirror, rotate_steps: augmentation (`augment_regions`): each training region is mirrored left-right with
     probability 1/2 and turned about its viewing axis by k theta bins (30 deg), k uniform in [-rotate_steps,
-    rotate_steps]; the labels move with the points, so the targets stay exact."""
+    rotate_steps]; the labels move with the points, so the targets stay exact; anchor_sigma_deg: > 0 makes the
+    soft anchor labels a Gaussian of the angle to the closest label (`anchor_targets`), 0 the spec's cos(angle/2);
+    init: a LoG checkpoint (`save_log`) whose weights and anchors the training starts from (fine-tuning; its
+    model config must equal `model`), "" for fresh weights."""
 
     model: LoGConfig = field(default_factory=LoGConfig)
     loss: LossWeights = field(default_factory=LossWeights)
@@ -71,6 +74,8 @@ class LoGTraining:
     max_train_regions: int = 0
     mirror: bool = True
     rotate_steps: int = 1
+    anchor_sigma_deg: float = 0.0
+    init: str = ""
 
 
     def validate(self) -> None:
@@ -85,6 +90,9 @@ class LoGTraining:
         _check(self.shift_update_every >= 1 and self.max_train_regions >= 0,
                "log.shift_update_every must be >= 1 and log.max_train_regions >= 0")
         _check(0 <= self.rotate_steps <= 6, f"log.rotate_steps must be in [0, 6], got {self.rotate_steps}")
+        _check(0 <= self.anchor_sigma_deg <= 90,
+               f"log.anchor_sigma_deg must be in [0, 90], got {self.anchor_sigma_deg}")
+        _check(not self.init or Path(self.init).is_file(), f"log.init: no checkpoint at {self.init!r}")
 
 
 @dataclass
@@ -183,9 +191,10 @@ class TrainingData:
                 "regions_with_labels": int((a["theta_bin"] >= 0).sum()), "datagen_config": self.config_text}
 
     def region_batch(self, idx: np.ndarray, anchors_gamma: torch.Tensor, anchors_beta: torch.Tensor,
-                     mirror: np.ndarray | None = None, turns: np.ndarray | None = None):
+                     mirror: np.ndarray | None = None, turns: np.ndarray | None = None, sigma_deg: float = 0.0):
         """(points (B, N, 3) float32, LoGTargets with anchor targets for the given anchors, shift angles (M, 2)).
-        mirror (B,) bool, turns (B,) int: augmentation of the sorted batch (`augment_regions`)."""
+        mirror (B,) bool, turns (B,) int: augmentation of the sorted batch (`augment_regions`); sigma_deg: the soft
+        labels' kernel (`anchor_targets`)."""
         a = self.arrays
         idx = np.sort(idx)  # contiguous reads
         batch = {k: a[k][idx] for k in ("points_L", "theta_bin", "theta_residual", "width_log", "label_R",
@@ -196,7 +205,7 @@ class TrainingData:
         soft, offset, mask = anchor_targets(torch.from_numpy(batch["label_R"]), torch.from_numpy(batch["label_offset"]),
                                             torch.from_numpy(a["label_count"][idx]),
                                             torch.from_numpy(batch["label_theta"].astype(np.float32)),
-                                            anchors_gamma, anchors_beta)
+                                            anchors_gamma, anchors_beta, sigma_deg)
         targets = LoGTargets(torch.from_numpy(batch["theta_bin"]),
                              torch.from_numpy(batch["theta_residual"].astype(np.float32)),
                              torch.from_numpy(batch["width_log"]), soft, offset, mask)
@@ -340,7 +349,7 @@ def plot_history(history: list[dict], path: Path, title: str) -> None:
 
 @torch.no_grad()
 def evaluate_log(model: LocalGraspModel, data: TrainingData, idx: np.ndarray, loss_fn: LoGLoss,
-                 batch_size: int = 256) -> dict:
+                 batch_size: int = 256, sigma_deg: float = 0.0) -> dict:
     """Validation numbers: mean loss terms (teacher forced), theta-bin accuracy, and for labelled regions the mean
     soft label of the top-scored anchor (1 = the model's best anchor is on a ground-truth grasp)."""
     model.eval()
@@ -348,7 +357,7 @@ def evaluate_log(model: LocalGraspModel, data: TrainingData, idx: np.ndarray, lo
     n_batches, correct, labelled, top_soft = 0, 0, 0, 0.0
     for start in range(0, len(idx), batch_size):
         points, targets, _ = data.region_batch(idx[start:start + batch_size], model.anchors_gamma,
-                                               model.anchors_beta)
+                                               model.anchors_beta, sigma_deg=sigma_deg)
         output = model(points, targets.theta_bin)
         _, parts = loss_fn(output, targets)
         for k, v in parts.items():
@@ -377,6 +386,11 @@ def train_log(config: TrainConfig, data: TrainingData, out: Path, show_progress:
                                                                             replace=False))
     torch.manual_seed(config.seed)
     model = LocalGraspModel(dataclasses.replace(cfg.model))
+    if cfg.init:
+        start, _ = load_log(cfg.init)
+        _check(start.config == model.config, f"log.init {cfg.init}: its model config {start.config} differs from "
+               f"log.model {model.config}")
+        model.load_state_dict(start.state_dict())  # weights and anchors
     optimiser = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     shifter = AnchorShifter(model, update_every=cfg.shift_update_every, active_epochs=cfg.shift_epochs)
     loss_fn = LoGLoss(cfg.loss)
@@ -415,7 +429,7 @@ def train_log(config: TrainConfig, data: TrainingData, out: Path, show_progress:
             mirror = aug.random(n) < 0.5 if cfg.mirror else None
             turns = aug.integers(-cfg.rotate_steps, cfg.rotate_steps + 1, n) if cfg.rotate_steps else None
             points, targets, shift = data.region_batch(batches[b], model.anchors_gamma, model.anchors_beta,
-                                                       mirror, turns)
+                                                       mirror, turns, cfg.anchor_sigma_deg)
             output = model(points, targets.theta_bin)
             loss, parts = loss_fn(output, targets)
             if not torch.isfinite(loss):
@@ -445,7 +459,8 @@ def train_log(config: TrainConfig, data: TrainingData, out: Path, show_progress:
                 snapshot()
         if shifter.active(epoch) and epoch + 1 == cfg.shift_epochs:
             shifter.step()  # the last partial accumulation still counts
-        metrics = evaluate_log(model, data, val_idx, loss_fn) if len(val_idx) else {"loss": {}}
+        metrics = (evaluate_log(model, data, val_idx, loss_fn, sigma_deg=cfg.anchor_sigma_deg) if len(val_idx)
+                   else {"loss": {}})
         history.append({"split": "val", "epoch_float": epoch + 1.0, **metrics,
                         "seconds": round(time.perf_counter() - start, 1)})
         bar.write(f"epoch {epoch}: val {json.dumps({k: round(v, 4) for k, v in metrics['loss'].items()})} "

@@ -194,3 +194,26 @@ def test_heatmap_sample_geometry():
         assert target[v, u] > 0.8
     assert target.max() <= 1.0 and (target > 0.1).sum() < 40
     assert not valid[:, :5].any() and valid[5:40, 20:70].all()
+
+
+def test_gaussian_soft_anchor_labels():
+    import torch
+
+    from flexlog.anchors import anchor_targets
+
+    # One region, one label at gamma = anchor 3 (0 deg) + 10 deg, beta on anchor 3; theta 0; a second region with none.
+    ag = np.deg2rad([-60.0, -40.0, -20.0, 0.0, 20.0, 40.0, 60.0])
+    ab = ag.copy()
+    R = np.zeros((2, 2, 3, 3))
+    R[0, 0] = rotation_from_angles(0.0, np.deg2rad(10.0), 0.0)
+    R[:, 1] = np.eye(3)  # padding beyond the counts
+    args = [torch.from_numpy(a) for a in (R, np.zeros((2, 2, 3)), np.array([1, 0]), np.zeros(2))]
+    plain, _, mask = anchor_targets(*args, torch.from_numpy(ag), torch.from_numpy(ab))
+    sharp, _, mask12 = anchor_targets(*args, torch.from_numpy(ag), torch.from_numpy(ab), sigma_deg=12.0)
+    on, next_on, far = 3 + 7 * 3, 4 + 7 * 3, 6 + 7 * 3  # gamma 0, 20 and 60 deg at beta 0: 10, 10 and 50 deg away
+    assert plain[0, on] == pytest.approx(np.cos(np.deg2rad(5.0)), abs=1e-6)  # cos(angle / 2)
+    for a, angle in ((on, 10.0), (next_on, 10.0), (far, 50.0)):
+        assert sharp[0, a] == pytest.approx(np.exp(-0.5 * (angle / 12.0) ** 2), abs=1e-5)
+    assert sharp[0, far] < 1e-3 < plain[0, far] - 0.9  # the plain label hardly falls off; the Gaussian does
+    assert torch.equal(mask, mask12) and bool(mask[0, on]) and not bool(mask[0, far])  # positives: the similarity's
+    assert float(sharp[1].abs().max()) == 0.0 and float(plain[1].abs().max()) == 0.0  # no label: all 0

@@ -144,6 +144,10 @@ def test_bad_inputs(tmp_path, data):
     np.savez(bad / "shard_00000.npz", points_L=np.zeros((1, 4, 3)))
     with pytest.raises(ValueError, match="missing arrays"):
         train.TrainingData(bad)
+    with pytest.raises(ValueError, match="anchor_sigma_deg"):
+        train.load_config(text="{log: {anchor_sigma_deg: -1}}")
+    with pytest.raises(ValueError, match="log.init: no checkpoint"):
+        train.load_config(text="{log: {init: /no/such/log.pt}}")
     train.run(train.load_config(text=TINY), data, tmp_path / "run", what="heatmap", show_progress=False)
     with pytest.raises(ValueError, match="different training config"):
         train.run(train.load_config(text=TINY.replace("epochs: 2, batch_size: 2", "epochs: 3, batch_size: 2")),
@@ -197,3 +201,25 @@ def test_augmentation_matches_targets_of_the_transformed_region(mirror, turn):
     g_out = np.sort(np.abs(np.nan_to_num(out["shift_angles"][..., 0], nan=9)), axis=1)
     g_exp = np.sort(np.abs(np.nan_to_num(expected_sets.shift_angles[..., 0], nan=9)), axis=1)
     np.testing.assert_allclose(g_out[ok], g_exp[ok], atol=1e-4)
+
+
+def test_fine_tuning_starts_from_the_checkpoint(data, tmp_path):
+    first = train.run(train.load_config(text=TINY), data, tmp_path / "first", what="log", show_progress=False)["log"]
+    start, _ = load_log(first)
+    tuned_text = TINY.replace("shift_epochs: 1,", f"shift_epochs: 0, init: {first}, anchor_sigma_deg: 12,")
+    config = train.load_config(text=tuned_text)
+    d = train.TrainingData(data)
+    _, val = d.split(3)
+    loss = LoGLoss()
+    fresh = train.LocalGraspModel(start.config)  # what the run would start from without init
+    assert train.evaluate_log(start, d, val, loss)["loss"]["total"] < train.evaluate_log(fresh, d, val,
+                                                                                           loss)["loss"]["total"]
+    tuned, extra = load_log(train.run(config, data, tmp_path / "tuned", what="log", show_progress=False)["log"])
+    torch.testing.assert_close(tuned.anchors_gamma, start.anchors_gamma)  # the anchors came along and stayed
+    assert extra["anchor_updates"] == 0
+    changed = [k for k, v in tuned.state_dict().items() if not torch.equal(v, start.state_dict()[k])]
+    assert changed and "anchors_gamma" not in changed
+    # A checkpoint of another architecture cannot start this model.
+    other = TINY.replace("width: 8", "width: 16").replace("shift_epochs: 1,", f"shift_epochs: 0, init: {first},")
+    with pytest.raises(ValueError, match="differs from log.model"):
+        train.run(train.load_config(text=other), data, tmp_path / "other", what="log", show_progress=False)
