@@ -42,11 +42,15 @@ station-demo: setup
 test: setup
 	$(PY) -m pytest -q -ra
 
-# Regenerates the shipped weights from the repository alone (about 2 h on 2 cores; both steps resume when rerun).
+# Regenerates the shipped weights from the repository alone (the measured steps add up to about 2 h 40 min on 2
+# cores; every step resumes when rerun): the data, both networks (stage 1), then the LoG fine-tuned with Gaussian
+# soft anchor labels (stage 2, flexlog/weights/finetune.yaml).
 weights: setup
 	$(PY) -m flexlog.data --out $(DATA) --scenes 600 --shard_size 10 --workers $(WORKERS)
 	$(PY) -m flexlog.train --data $(DATA) --out $(TRAIN_OUT) --config_file flexlog/weights/train.yaml
-	cp $(TRAIN_OUT)/log.pt $(TRAIN_OUT)/heatmap.pt flexlog/weights/
+	$(PY) -m flexlog.train --data $(DATA) --out $(TRAIN_OUT)/finetune --config_file flexlog/weights/finetune.yaml \
+	  --config_text "{log: {init: $(TRAIN_OUT)/log.pt}}" --what log
+	cp $(TRAIN_OUT)/finetune/log.pt $(TRAIN_OUT)/heatmap.pt flexlog/weights/
 
 # The model ablation (README "Model ablation"): four LoG encoders trained alike on a 200-scene set (2 epochs each),
 # then scored with the shipped heatmap network on held-out scenes. The steps measured here add up to about an hour

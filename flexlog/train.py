@@ -386,11 +386,13 @@ def train_log(config: TrainConfig, data: TrainingData, out: Path, show_progress:
                                                                             replace=False))
     torch.manual_seed(config.seed)
     model = LocalGraspModel(dataclasses.replace(cfg.model))
+    init_record = None
     if cfg.init:
-        start, _ = load_log(cfg.init)
+        start, start_extra = load_log(cfg.init)
         _check(start.config == model.config, f"log.init {cfg.init}: its model config {start.config} differs from "
                f"log.model {model.config}")
         model.load_state_dict(start.state_dict())  # weights and anchors
+        init_record = init_provenance(cfg.init, start_extra)
     optimiser = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     shifter = AnchorShifter(model, update_every=cfg.shift_update_every, active_epochs=cfg.shift_epochs)
     loss_fn = LoGLoss(cfg.loss)
@@ -477,7 +479,17 @@ def train_log(config: TrainConfig, data: TrainingData, out: Path, show_progress:
                              "beta": np.degrees(model.anchors_beta.numpy()).tolist()},
              "anchor_updates": shifter.updates, "final_val": history[-1] if history else {},
              "loss_terms": list(LOSS_TERMS)}
+    if init_record is not None:
+        extra["init"] = init_record
     return save_log(out / "log.pt", model.eval(), extra)
+
+
+def init_provenance(path: str | os.PathLike, extra: dict) -> dict:
+    """What a fine-tuned checkpoint records of the one it started from (`log.init`): its path and its own training
+    record (config, data, anchor updates, final validation, and its own `init`, if it was fine-tuned too)."""
+    keys = ("train_config", "data", "train_regions", "val_regions", "anchors_deg", "anchor_updates", "final_val",
+            "init")
+    return {"checkpoint": str(path), **{k: extra[k] for k in keys if k in extra}}
 
 
 # --------------------------------------------------------------------------------------------------- heatmap

@@ -217,6 +217,9 @@ def test_fine_tuning_starts_from_the_checkpoint(data, tmp_path):
     tuned, extra = load_log(train.run(config, data, tmp_path / "tuned", what="log", show_progress=False)["log"])
     torch.testing.assert_close(tuned.anchors_gamma, start.anchors_gamma)  # the anchors came along and stayed
     assert extra["anchor_updates"] == 0
+    _, first_extra = load_log(first)
+    assert extra["init"]["checkpoint"] == str(first) and extra["init"]["anchor_updates"] == first_extra[
+        "anchor_updates"] >= 1  # the provenance of the start
     changed = [k for k, v in tuned.state_dict().items() if not torch.equal(v, start.state_dict()[k])]
     assert changed and "anchors_gamma" not in changed
     # A checkpoint of another architecture cannot start this model.
