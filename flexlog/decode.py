@@ -23,7 +23,7 @@ class DecodeConfig:
     min_score: float = 0.0
     # Decoded grasps get a finger depth of 1 cm and 2 cm more width than predicted, from the 20 best anchors of
     # each region. Chosen on 16 tuning scenes (8 seen, 8 novel; seeds 2000000-2000007, apart from the benchmark's
-    # and the training data's) with the shipped weights: GraspNet AP 53.8 / 34.2 against 47.5 / 29.8 for the 10
+    # and the training data's) with the stage-1 weights: GraspNet AP 53.8 / 34.2 against 47.5 / 29.8 for the 10
     # best anchors and +1 cm (2 cm depth: far lower; 1.5 cm: +0.9 seen, -7.8 novel; +3 cm or 30 anchors: no
     # better). See README "Grasp detection".
     depth: float = 0.01

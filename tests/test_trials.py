@@ -235,3 +235,24 @@ def test_a_click_scene_ends_when_nothing_is_left_to_click():
     assert trials.nothing_to_click(ClickState(attempt=3, label=7), 3, states) == ""  # a target was clicked
     assert trials.nothing_to_click(ClickState(attempt=2, label=-1), 3, states) == ""  # not yet asked for attempt 3
     assert trials.nothing_to_click(ClickState(), 0, states) == ""  # the first click is not made yet
+
+
+def test_limit_spin_slows_only_fast_spinning_bodies():
+    from pydrake.math import RigidTransform
+    from pydrake.multibody.math import SpatialVelocity
+    from pydrake.multibody.plant import MultibodyPlant
+    from pydrake.multibody.tree import SpatialInertia
+
+    plant = MultibodyPlant(time_step=0.002)
+    inertia = SpatialInertia.SolidCylinderWithMass(0.026, 0.008, 0.06, [0, 0, 1])
+    fast, slow = (plant.AddRigidBody(name, inertia) for name in ("fast", "slow"))
+    plant.Finalize()
+    context = plant.CreateDefaultContext()
+    plant.SetFreeBodyPose(context, fast, RigidTransform([0, 0, 1]))
+    plant.SetFreeBodySpatialVelocity(fast, SpatialVelocity([0, 120, 160], [1, 2, 3]), context)  # 200 rad/s
+    plant.SetFreeBodySpatialVelocity(slow, SpatialVelocity([3, 0, 4], [0, 0, -1]), context)  # 5 rad/s
+    assert trials.limit_spin(plant, context, [fast, slow], 50.0) == ["fast"]
+    V = plant.EvalBodySpatialVelocityInWorld(context, fast)
+    np.testing.assert_allclose(V.rotational(), [0, 30, 40], atol=1e-9)  # the same axis, 50 rad/s
+    np.testing.assert_allclose(V.translational(), [1, 2, 3], atol=1e-9)
+    np.testing.assert_allclose(plant.EvalBodySpatialVelocityInWorld(context, slow).rotational(), [3, 0, 4])
