@@ -38,7 +38,6 @@ class ClickState:
     label: int = -1  # the clicked body's label (int(body.index())), -1 when nothing was visible
     pixel: tuple[int, int] = (0, 0)  # (u, v); (0, 0) with label -1
     history: tuple = ()  # ((attempt, label, u, v), ...) of every click so far
-    visible_pixels: int = 0  # how many pixels of the clicked object were visible
 
 
 def graspable_pixel(mask: np.ndarray) -> tuple[int, int]:
@@ -103,8 +102,7 @@ class ScriptedClicker(LeafSystem):
         else:
             label = -1
         pixel = graspable_pixel(label_image == label) if label >= 0 else (0, 0)
-        new = ClickState(attempt, label, pixel, current.history + ((attempt, label, pixel[0], pixel[1]),),
-                         counts.get(label, 0))
+        new = ClickState(attempt, label, pixel, current.history + ((attempt, label, pixel[0], pixel[1]),))
         state.get_mutable_abstract_state(self._state).set_value(dataclasses.replace(new))
 
     def _CalcGuidance(self, context, output):

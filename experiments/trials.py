@@ -270,6 +270,7 @@ def _simulate(config, job, scene_dir: Path, base: dict, records: list, emit, use
     from planning.ompl_planner import PlannerConfig
     from planning.pick import PickConfig
     from station.meshcat_tools import save_replay
+    from station.object_bodies import limit_spin
     from station.scene import scene_for
 
     scenario = scenario_for(config, job)
@@ -325,7 +326,9 @@ def _simulate(config, job, scene_dir: Path, base: dict, records: list, emit, use
     while not stop:
         t = round(t + config.step, 6)
         simulator.AdvanceTo(t)
-        spin_limited += len(limit_spin(plant, plant_context, bodies, MAX_OBJECT_SPIN))
+        # The numerical safeguard against runaway spins (`station.object_bodies.limit_spin`); the scene record
+        # counts body x check ("spin_limited": an object in free fall below the table is clamped at every check).
+        spin_limited += len(limit_spin(plant, plant_context, bodies))
         collisions |= _robot_contacts(contacts_port.Eval(station_context), plant, watched)
         reports = attempts_port.Eval(context)
         # Judge a report once the released object had time to land (0.5 s after the report).
@@ -398,32 +401,6 @@ def nothing_to_click(click, judged: int, states: dict[str, str]) -> str:
         return ""
     left = sum(s == "table" for s in states.values())
     return f"nothing left to click ({left} object{'s' * (left != 1)} on the table, none visible)"
-
-
-# rad/s. The plant's discrete step integrates the gyroscopic term explicitly, so a light, slender object spun up
-# fast (a 26 g pill squeezed out from under another object at 170 rad/s) gains spin on every 2 ms step until its
-# state is NaN half a second later. Objects in these trials never spin that fast legitimately; like a physics
-# engine's maximum angular velocity (PhysX's, for one), the trial loop scales faster spins down to this rate at
-# every check (`TrialsConfig.step`); the scene record counts how often it did ("spin_limited": body x check; an
-# object that fell off the table, in free fall below it, is clamped again at every check).
-MAX_OBJECT_SPIN = 50.0
-
-
-def limit_spin(plant, plant_context, bodies, max_rate: float) -> list[str]:
-    """Scales the angular velocity of each of `bodies` (free bodies of `plant`) down to `max_rate` rad/s where it is
-    faster (the direction and the translational velocity stay); returns the names of the bodies it changed."""
-    from pydrake.multibody.math import SpatialVelocity
-
-    changed = []
-    for body in bodies:
-        V = plant.EvalBodySpatialVelocityInWorld(plant_context, body)
-        w = V.rotational()
-        rate = float(np.linalg.norm(w))
-        if rate > max_rate:
-            plant.SetFreeBodySpatialVelocity(body, SpatialVelocity(w * (max_rate / rate), V.translational()),
-                                             plant_context)
-            changed.append(body.name())
-    return changed
 
 
 def _robot_bodies_to_watch(plant, station_parts) -> dict[int, str]:

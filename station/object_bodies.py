@@ -23,6 +23,7 @@ from pydrake.geometry import (
     Rgba,
 )
 from pydrake.math import RigidTransform
+from pydrake.multibody.math import SpatialVelocity
 from pydrake.multibody.plant import CoulombFriction, MultibodyPlant
 from pydrake.multibody.tree import RigidBody, RotationalInertia, SpatialInertia
 
@@ -82,3 +83,26 @@ def add_object(plant: MultibodyPlant, model: ObjectModel, index: int) -> RigidBo
         shape = Convex(_in_memory(model.obj_text_of_piece(i), f"{hint}_piece{i}.obj"))
         plant.RegisterCollisionGeometry(body, X_BG, shape, f"collision{i}", proximity)
     return body
+
+
+# rad/s. The plant's discrete step integrates the gyroscopic term explicitly, so a light, slender object spun up
+# fast (a 26 g pill squeezed out from under another object at 170 rad/s) gains spin on every 2 ms step until its
+# state is NaN half a second later. Objects on this table never spin that fast legitimately. Like a physics
+# engine's maximum angular velocity (PhysX clamps at 100 rad/s by default, Unity at 50), a simulation loop calls
+# `limit_spin` between steps (the trials do, at every check of the controller).
+MAX_OBJECT_SPIN = 50.0
+
+
+def limit_spin(plant: MultibodyPlant, plant_context, bodies, max_rate: float = MAX_OBJECT_SPIN) -> list[str]:
+    """Scales the angular velocity of each of `bodies` (free bodies of `plant`) down to `max_rate` rad/s where it is
+    faster (the direction and the translational velocity stay); returns the names of the bodies it changed."""
+    changed = []
+    for body in bodies:
+        V = plant.EvalBodySpatialVelocityInWorld(plant_context, body)
+        w = V.rotational()
+        rate = float(np.linalg.norm(w))
+        if rate > max_rate:
+            plant.SetFreeBodySpatialVelocity(body, SpatialVelocity(w * (max_rate / rate), V.translational()),
+                                             plant_context)
+            changed.append(body.name())
+    return changed

@@ -435,3 +435,26 @@ def test_bad_arguments(tmp_path):
         load_mesh_object(path, scale=0.0)
     with pytest.raises(ValueError, match="density"):
         load_mesh_object(path, density=-1.0)
+
+
+def test_limit_spin_slows_only_fast_spinning_bodies():
+    from pydrake.math import RigidTransform
+    from pydrake.multibody.math import SpatialVelocity
+    from pydrake.multibody.plant import MultibodyPlant
+    from pydrake.multibody.tree import SpatialInertia
+
+    from station.object_bodies import limit_spin
+
+    plant = MultibodyPlant(time_step=0.002)
+    inertia = SpatialInertia.SolidCylinderWithMass(0.026, 0.008, 0.06, [0, 0, 1])
+    fast, slow = (plant.AddRigidBody(name, inertia) for name in ("fast", "slow"))
+    plant.Finalize()
+    context = plant.CreateDefaultContext()
+    plant.SetFreeBodyPose(context, fast, RigidTransform([0, 0, 1]))
+    plant.SetFreeBodySpatialVelocity(fast, SpatialVelocity([0, 120, 160], [1, 2, 3]), context)  # 200 rad/s
+    plant.SetFreeBodySpatialVelocity(slow, SpatialVelocity([3, 0, 4], [0, 0, -1]), context)  # 5 rad/s
+    assert limit_spin(plant, context, [fast, slow], 50.0) == ["fast"]
+    V = plant.EvalBodySpatialVelocityInWorld(context, fast)
+    np.testing.assert_allclose(V.rotational(), [0, 30, 40], atol=1e-9)  # the same axis, 50 rad/s
+    np.testing.assert_allclose(V.translational(), [1, 2, 3], atol=1e-9)
+    np.testing.assert_allclose(plant.EvalBodySpatialVelocityInWorld(context, slow).rotational(), [3, 0, 4])

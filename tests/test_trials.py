@@ -216,12 +216,12 @@ def test_scripted_user_clicks_the_most_visible_object_when_none_is_clearly_visib
     labels[40:43, 50:53] = 3  # 9 px: below min_visible
     for seed in range(4):
         state = _click_once(labels, [1, 2, 3], seed, min_pixels=200, min_visible=20)
-        assert (state.label, state.visible_pixels) == (2, 49)
+        assert state.label == 2 and np.count_nonzero(labels == state.label) == 49
         u, v = state.pixel
         assert labels[v, u] == 2 and (u, v) == (33, 23)  # the mask's centre: farthest from its border
     # Nothing visible enough: no target (label -1), which ends a trial scene instead of a click at (0, 0).
     state = _click_once(labels, [3], min_pixels=200, min_visible=20)
-    assert (state.label, state.pixel, state.visible_pixels) == (-1, (0, 0), 0)
+    assert (state.label, state.pixel) == (-1, (0, 0))
     with pytest.raises(ValueError, match="min_visible"):
         _click_once(labels, [1], min_pixels=10, min_visible=20)
 
@@ -236,23 +236,3 @@ def test_a_click_scene_ends_when_nothing_is_left_to_click():
     assert trials.nothing_to_click(ClickState(attempt=2, label=-1), 3, states) == ""  # not yet asked for attempt 3
     assert trials.nothing_to_click(ClickState(), 0, states) == ""  # the first click is not made yet
 
-
-def test_limit_spin_slows_only_fast_spinning_bodies():
-    from pydrake.math import RigidTransform
-    from pydrake.multibody.math import SpatialVelocity
-    from pydrake.multibody.plant import MultibodyPlant
-    from pydrake.multibody.tree import SpatialInertia
-
-    plant = MultibodyPlant(time_step=0.002)
-    inertia = SpatialInertia.SolidCylinderWithMass(0.026, 0.008, 0.06, [0, 0, 1])
-    fast, slow = (plant.AddRigidBody(name, inertia) for name in ("fast", "slow"))
-    plant.Finalize()
-    context = plant.CreateDefaultContext()
-    plant.SetFreeBodyPose(context, fast, RigidTransform([0, 0, 1]))
-    plant.SetFreeBodySpatialVelocity(fast, SpatialVelocity([0, 120, 160], [1, 2, 3]), context)  # 200 rad/s
-    plant.SetFreeBodySpatialVelocity(slow, SpatialVelocity([3, 0, 4], [0, 0, -1]), context)  # 5 rad/s
-    assert trials.limit_spin(plant, context, [fast, slow], 50.0) == ["fast"]
-    V = plant.EvalBodySpatialVelocityInWorld(context, fast)
-    np.testing.assert_allclose(V.rotational(), [0, 30, 40], atol=1e-9)  # the same axis, 50 rad/s
-    np.testing.assert_allclose(V.translational(), [1, 2, 3], atol=1e-9)
-    np.testing.assert_allclose(plant.EvalBodySpatialVelocityInWorld(context, slow).rotational(), [3, 0, 4])
