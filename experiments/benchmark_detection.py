@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from experiments.pipeline import station_workspace, torch_threads
 from flexlog.baselines.antipodal import AntipodalDetector
 from flexlog.detector import SHIPPED_HEATMAP, SHIPPED_LOG, FlexLoG
 from flexlog.evaluation import SceneObjects, evaluate_scene, scene_point_cloud, summarize, toap
@@ -45,6 +46,7 @@ class DetectorEntry:
     timings: object  # callable() -> dict of the last call's stage times
     guidance: object  # default guidance for AP (None for target-only)
     toap: bool = True  # also run mask guidance for TOAP (off for a second guidance of the same detector)
+    torch_threads: int = 2  # torch's intra-op threads while this detector runs (experiments.pipeline.torch_threads)
 
 
 @dataclass
@@ -74,14 +76,17 @@ def make_detectors(log_checkpoint: Path | None, heatmap_checkpoint: Path | None,
     flexlog.config.workspace = list(workspace or [])
     entries = []
     if "uniform" in detectors:
-        entries.append(DetectorEntry("FlexLoG-uniform", flexlog.detect, lambda: flexlog.last.timings, Uniform()))
+        entries.append(DetectorEntry("FlexLoG-uniform", flexlog.detect, lambda: flexlog.last.timings, Uniform(),
+                                     torch_threads=torch_threads("uniform")))
+    few = torch_threads("heatmap")  # K regions (and the TOAP mask's): the compiled kernels take the cores
     if "heatmap" in detectors and flexlog.heatmap_model is not None:
         entries.append(DetectorEntry("FlexLoG-heatmap", flexlog.detect, lambda: flexlog.last.timings,
-                                     Heatmap(k=k_regions), toap="uniform" not in detectors))
+                                     Heatmap(k=k_regions), toap="uniform" not in detectors, torch_threads=few))
     for label, path in variants or []:
         variant = FlexLoG.from_checkpoint(path, heatmap, dataclasses.replace(flexlog.config))
         entries.append(DetectorEntry(f"FlexLoG-heatmap [{label}]", variant.detect,
-                                     lambda v=variant: v.last.timings, Heatmap(k=k_regions), toap=False))
+                                     lambda v=variant: v.last.timings, Heatmap(k=k_regions), toap=False,
+                                     torch_threads=few))
         weights += f"; [{label}] LoG weights {path}"
     if "antipodal" in detectors:
         baseline = AntipodalDetector()
@@ -118,9 +123,6 @@ def scene_objects(view: RenderedView) -> SceneObjects:
 def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: int, log_checkpoint: Path | None,
         heatmap_checkpoint: Path | None, k_regions: int, detectors: tuple[str, ...] = DETECTORS,
         variants: list[tuple[str, Path]] | None = None) -> dict:
-    torch.set_num_threads(2)
-    from experiments.pipeline import station_workspace
-
     workspace = station_workspace(load_scenario("demo"))
     detectors, weights = make_detectors(log_checkpoint, heatmap_checkpoint, k_regions, workspace, detectors, variants)
     if not detectors:
@@ -147,6 +149,7 @@ def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: in
             for d in detectors:
                 tally = tallies[(d.name, split)]
                 try:
+                    torch.set_num_threads(d.torch_threads)
                     start = time.perf_counter()
                     grasps = d.run(view.depth, intrinsics, d.guidance, view.X_WC, seed)
                     tally.seconds.append(time.perf_counter() - start)
@@ -154,6 +157,7 @@ def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: in
                     tally.counts.append(len(grasps))
                     tally.ap.append(evaluate_scene(grasps, truth, cloud=cloud))
                     if target is not None and d.toap:
+                        torch.set_num_threads(torch_threads("mask"))
                         mask = Mask(view.label == target.label)
                         target_grasps = d.run(view.depth, intrinsics, mask, view.X_WC, seed)
                         tally.toap.append(toap(target_grasps, truth, target.label, cloud=cloud))

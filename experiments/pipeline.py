@@ -6,10 +6,10 @@ controller. It is also the documented example of composing the blocks in your ow
     controller ur5e.position, gripper.position, gripper.force_limit --> station
 """
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import torch
 from pydrake.common.value import AbstractValue
 from pydrake.geometry import Meshcat
 from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
@@ -66,6 +66,17 @@ def station_workspace(scenario: Scenario, margin: float = 0.15) -> list[float]:
     return [max(x0, 0.15), x1, max(y0, bin_y), y1, -0.05, 0.4]
 
 
+def torch_threads(guidance: str, workers: int = 1) -> int:
+    """Torch's intra-op threads for detection with `guidance` when `workers` processes share this machine's cores.
+
+    FlexLoG's compiled kernels (numba) use every core; a second pool of torch threads beside them slows a
+    48-region detection. Measured on 2 cores, 8 scenes, 4 passes: heatmap detection 101-118 ms (median) with 1
+    torch thread, 116-118 with 2 and OMP_WAIT_POLICY=PASSIVE, 131-161 with 2. The full uniform grid's large
+    batches gain from the second thread (0.93 s against 1.17-1.20 s)."""
+    cores = max(1, (os.cpu_count() or 1) // max(1, workers))
+    return cores if guidance == "uniform" else 1
+
+
 def make_detector(config: PipelineConfig):
     if config.detector == "antipodal":
         return AntipodalDetector()
@@ -74,7 +85,6 @@ def make_detector(config: PipelineConfig):
     for path in (log, heatmap):
         if not path.is_file():
             raise FileNotFoundError(f"checkpoint not found: {path}")
-    torch.set_num_threads(2)
     detector = FlexLoG.from_checkpoint(log, heatmap)
     detector.config.workspace = station_workspace(config.scenario)
     return detector

@@ -485,12 +485,14 @@ def _append(path: Path, record: dict) -> None:
 
 
 def _worker(args) -> list[dict]:
-    config_text, job, out, replay = args
+    config_text, job, out, replay, workers = args
     config = yaml_load_typed(schema=TrialsConfig, data=config_text, defaults=TrialsConfig())
     results = Path(out) / "results.jsonl"
     import torch
 
-    torch.set_num_threads(1)
+    from experiments.pipeline import torch_threads
+
+    torch.set_num_threads(torch_threads(config.guidance, workers))
     return run_scene(config, job, Path(out), emit=lambda r: _append(results, r), use_meshcat=replay)
 
 
@@ -528,6 +530,11 @@ def run(config: TrialsConfig, out: str | os.PathLike, workers: int = 1, resume: 
         if ray_address:
             _run_ray(config, todo, out, ray_address, results, tally)
         elif workers <= 1:
+            import torch
+
+            from experiments.pipeline import torch_threads
+
+            torch.set_num_threads(torch_threads(config.guidance))
             for job in todo:
                 run_scene(config, job, out, emit=lambda r: (_append(results, r), tally(r)))
         else:
@@ -535,8 +542,9 @@ def run(config: TrialsConfig, out: str | os.PathLike, workers: int = 1, resume: 
 
             text = yaml_dump_typed(config)
             ctx = multiprocessing.get_context("spawn")
+            jobs = [(text, j, str(out), config.replay, workers) for j in todo]
             with ctx.Pool(workers) as pool:
-                for records in pool.imap_unordered(_worker, [(text, j, str(out), config.replay) for j in todo]):
+                for records in pool.imap_unordered(_worker, jobs):
                     for r in records:
                         tally(r)
     finally:
@@ -558,6 +566,9 @@ def _run_ray(config, jobs, out: Path, address: str, results: Path, tally) -> Non
     def remote_scene(job):
         import tempfile
 
+        import torch
+
+        torch.set_num_threads(1)  # one core per task (num_cpus=1), as torch_threads gives with a worker per core
         with tempfile.TemporaryDirectory() as tmp:  # the node writes locally; records and files come back
             cfg = yaml_load_typed(schema=TrialsConfig, data=text, defaults=TrialsConfig())
             records = run_scene(cfg, job, Path(tmp), use_meshcat=cfg.replay)

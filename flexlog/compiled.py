@@ -1,6 +1,6 @@
 """Compiled CPU kernels (numba) for the hot loops: the depth image's back-projection and workspace mask, the ball
-query of the regions, the k nearest neighbours and the neighbour max-pool of the Local Grasp model, and the
-gripper-box point counts of `flexlog.gripper.check_grasps`.
+query of the regions and its row ranges, the farthest point sampling of the regions, the k nearest neighbours and
+the neighbour max-pool of the Local Grasp model, and the gripper-box point counts of `flexlog.gripper.check_grasps`.
 
 The optional fast backend of `flexlog.pointops` and `flexlog.gripper` (STYLE.md: every point op keeps its plain
 torch / numpy path, and these kernels give the same results). `AVAILABLE` is False when numba cannot be imported
@@ -96,6 +96,91 @@ def _gather_max(g, neighbours):
             for c in range(C):
                 if src[c] > row[c]:
                     row[c] = src[c]
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Farthest point sampling
+
+
+@njit(cache=True, fastmath=True, boundscheck=False, inline="always")
+def _squared_distances_to(x, y, z, qx, qy, qz, out):
+    for j in range(x.shape[0]):
+        dx = x[j] - qx
+        dy = y[j] - qy
+        dz = z[j] - qz
+        out[j] = dx * dx + dy * dy + dz * dz
+
+
+@njit(cache=True, boundscheck=False, inline="always")
+def _lower_and_max(new, dist):
+    """dist = min(dist, new) elementwise and its max, on int32 bit patterns (the order of non-negative float32
+    values): integer min / max vectorise where numba's float ones do not."""
+    best = np.int32(-2147483647)
+    for j in range(new.shape[0]):
+        a = new[j]
+        b = dist[j]
+        v = a if a < b else b
+        dist[j] = v
+        best = v if v > best else best
+    return best
+
+
+@njit(cache=True, boundscheck=False, inline="always")
+def _first_equal(values, target):
+    """The lowest j with values[j] == target (-1 if none), 16 entries per test."""
+    N = values.shape[0]
+    for c in range(0, N - N % 16, 16):
+        hit = False
+        for j in range(c, c + 16):
+            hit |= values[j] == target
+        if hit:
+            for j in range(c, c + 16):
+                if values[j] == target:
+                    return j
+    for j in range(N - N % 16, N):
+        if values[j] == target:
+            return j
+    return -1
+
+
+@njit(cache=True, parallel=True, boundscheck=False)
+def _fps(P, m, steps, start, counts, out):
+    """`pointops.farthest_point_sample`'s picks 0..steps-1 of each row b (before its cycling of short rows): pick 0
+    = start[b], pick i = the valid point (index < counts[b]) farthest from picks 0..i-1, ties to the lowest index.
+    Squared distances in float32, in coordinates relative to the start point (exact differences, no expansion);
+    the running minimum as int32 bit patterns, -1 for padding (below every distance), +inf's bits for unvisited."""
+    B, N, _ = P.shape
+    for b in prange(B):
+        n = counts[b]
+        s = start[b]
+        x = np.empty(N, np.float32)
+        y = np.empty(N, np.float32)
+        z = np.empty(N, np.float32)
+        d = np.empty(N, np.float32)
+        bits = d.view(np.int32)
+        dist = np.empty(N, np.int32)
+        for j in range(N):
+            x[j] = P[b, j, 0] - P[b, s, 0]
+            y[j] = P[b, j, 1] - P[b, s, 1]
+            z[j] = P[b, j, 2] - P[b, s, 2]
+            dist[j] = 2139095040 if j < n else -1  # the bits of +inf; -1: never picked
+        last = s
+        out[b, 0] = last
+        for i in range(1, steps):
+            _squared_distances_to(x, y, z, x[last], y[last], z[last], d)
+            last = max(_first_equal(dist, _lower_and_max(bits, dist)), 0)
+            out[b, i] = last
+
+
+def fps(points: np.ndarray, m: int, steps: int, start: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """(B, m) int64: picks 0..steps-1 of the farthest point sampling of points (B, N, 3) float32 from start (B,)
+    among the first counts (B,) points of each row (counts > 0 where start must be valid); columns >= steps are
+    zero (`pointops.farthest_point_sample` cycles them)."""
+    out = np.zeros((points.shape[0], m), dtype=np.int64)
+    with _LOCK:
+        _fps(np.ascontiguousarray(points, dtype=np.float32), m, steps, np.ascontiguousarray(start, dtype=np.int64),
+             np.ascontiguousarray(counts, dtype=np.int64), out)
     return out
 
 
@@ -222,6 +307,31 @@ def in_box(points: np.ndarray, R: np.ndarray, t: np.ndarray, lo: np.ndarray, hi:
 
 
 @njit(cache=True)
+def _row_keys(points, key):
+    """key[j] = y_j / z_j; returns (every z > 0, the largest drop max_j (max_{i <= j} key[i] - key[j])), as
+    `pointops._row_ranges` computes them (nothing is written past the first z <= 0)."""
+    top = -np.inf
+    drop = 0.0
+    for j in range(points.shape[0]):
+        z = points[j, 2]
+        if not z > 0:
+            return False, np.inf
+        k = points[j, 1] / z
+        key[j] = k
+        top = max(top, np.float64(k))
+        drop = max(drop, top - np.float64(k))
+    return True, drop
+
+
+def row_keys(points: np.ndarray) -> tuple[np.ndarray, bool, float]:
+    """(key (N,) y/z in points' dtype, whether every z > 0, the largest drop of key below its running maximum)."""
+    key = np.empty(len(points), dtype=points.dtype)
+    ok, drop = _row_keys(points, key)
+    return key, bool(ok), float(drop)
+
+
+
+@njit(cache=True)
 def _hash32(j):
     """murmur3 fmix32 of a point index (as `pointops._hash32_torch`)."""
     m = np.uint64(0xFFFFFFFF)
@@ -305,6 +415,8 @@ def warm_up() -> None:
     if not AVAILABLE:
         return
     smallest_k(np.zeros((1, 2, 4), dtype=np.float32), 2)
+    fps(np.zeros((1, 2, 3), np.float32), 2, 2, np.zeros(1, np.int64), np.full(1, 2, np.int64))
+    row_keys(np.ones((2, 3), np.float32))
     backproject_valid(np.ones((1, 1), np.float32), np.zeros(1, np.float32), np.zeros(1, np.float32),
                       np.ones(1, np.int64))
     in_box(np.zeros((1, 3), np.float32), np.eye(3), np.zeros(3), -np.ones(3), np.ones(3))

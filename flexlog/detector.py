@@ -228,9 +228,9 @@ class FlexLoG:
         lo, hi = grasps.t.min(axis=0) - reach, grasps.t.max(axis=0) + reach
         near = sparse[np.all((sparse >= lo) & (sparse <= hi), axis=1)]
         if cfg.support_plane:
-            # The plane from every 8th point of the sparse cloud (a table holds tens of thousands of them): 3.7 ms
-            # instead of 7.2 for every 2nd, and the same plane within 0.004 deg and 0.04 mm on 4 scenes.
-            plane = fit_support_plane(sparse[::8], cfg.plane_threshold, rng=np.random.default_rng(seed))
+            # The plane from every 32nd point of the sparse cloud (a table holds tens of thousands of them): 1.4-2.0
+            # ms instead of 5-6.7 for every 8th, and the same plane within 0.02 deg and 0.05 mm on 4 scenes.
+            plane = fit_support_plane(sparse[::32], cfg.plane_threshold, rng=np.random.default_rng(seed))
             if plane is not None:
                 normal, point = plane
                 grasps = grasps.take(np.nonzero(~collides_with_plane(grasps, point, normal, self.gripper))[0])

@@ -1,9 +1,10 @@
 """Point operations on batched clouds: farthest point sampling, ball query, k-nearest neighbours, voxel grid.
 
 Tensors in, tensors out, on the input's own device; nothing here names a device. Every operation is a plain
-vectorised torch computation; on CPU tensors `farthest_point_sample` runs the same algorithm as a numpy kernel
-(no copy of the input), because FPS is 511 dependent small steps and numpy's calls cost a fraction of torch's
-there (measured on 2 cores, 48 regions x 512 points: numpy kernel 12 ms, the torch loop 39 ms).
+vectorised torch computation; on CPU tensors `farthest_point_sample` runs the same algorithm as a compiled kernel
+(`flexlog.compiled`), or as a numpy kernel where numba is off, because FPS is 511 dependent small steps and
+torch's calls cost most there (measured on 2 cores, 48 regions x 768 candidates to 512 points: compiled 6 ms,
+numpy 22 ms, the torch loop 141 ms).
 
 Determinism: no operation draws random numbers. Where a "random" subset is wanted (`ball_query(overflow="random")`,
 `thin_mask`) it comes from a fixed integer hash of the point index (murmur3's 32-bit finaliser), so the same
@@ -101,7 +102,9 @@ def farthest_point_sample(points: torch.Tensor, m: int, start: str | int | torch
         raise ValueError("farthest_point_sample: every start index must be in [0, counts[b])")
     start_t = torch.where(has_points, start_t, torch.zeros_like(start_t))
     steps = int(min(m, int(counts_t.max())))
-    if device.type == "cpu":
+    if device.type == "cpu" and compiled.enabled():
+        picks = torch.from_numpy(compiled.fps(points.detach().numpy(), m, steps, start_t.numpy(), counts_t.numpy()))
+    elif device.type == "cpu":
         P, st, ct = points.detach().numpy(), start_t.numpy(), counts_t.numpy()
         rows = max(1, _FPS_CPU_ENTRIES // N)  # rows per pass: the working arrays stay in cache
         picks = torch.from_numpy(np.concatenate([_fps_numpy(P[s:s + rows], m, steps, st[s:s + rows], ct[s:s + rows])
@@ -273,11 +276,19 @@ def _row_ranges(points: torch.Tensor, centres: torch.Tensor, radius: float):
     camera (c_z > r) spans y/z in [tan(phi - alpha), tan(phi + alpha)], phi = atan2(c_y, c_z),
     alpha = asin(r / |(c_y, c_z)|): the tangents from the origin to its (y, z) shadow."""
     N = points.shape[0]
-    z = points[:, 2]
-    if N < 2 or not bool((z > 0).all()):
+    if N < 2:
         return None
-    key = (points[:, 1] / z).contiguous()
-    eps = float((torch.cummax(key, 0).values - key).max())
+    if points.device.type == "cpu" and compiled.enabled():  # one pass instead of five torch calls
+        key_np, ahead_of_camera, eps = compiled.row_keys(np.ascontiguousarray(points.detach().numpy()))
+        if not ahead_of_camera:
+            return None
+        key = torch.from_numpy(key_np)
+    else:
+        z = points[:, 2]
+        if not bool((z > 0).all()):
+            return None
+        key = (points[:, 1] / z).contiguous()
+        eps = float((torch.cummax(key, 0).values - key).max())
     if not eps <= 1e-4:
         return None
     c = centres.double()

@@ -63,6 +63,39 @@ def test_ball_query_matches_the_plain_path_on_scattered_and_image_ordered_clouds
 
 
 @needs_numba
+def test_fps_kernel_gives_the_torch_loops_picks_with_starts_and_padding(plain):
+    from flexlog.pointops import _fps_torch, farthest_point_sample
+
+    rng = np.random.default_rng(3)
+    points = torch.from_numpy((0.03 * rng.standard_normal((6, 700, 3))).astype(np.float32))
+    counts = torch.tensor([700, 512, 300, 37, 1, 0])
+    start = torch.tensor([0, 17, 299, 5, 0, 0])
+    picks = farthest_point_sample(points, 512, start=start, counts=counts).numpy()
+    raw = _fps_torch(points, 512, 512, start, counts).numpy()
+    for b, n in enumerate(counts.tolist()):
+        steps = min(n, 512)
+        np.testing.assert_array_equal(picks[b, :steps], raw[b, :steps])  # the same squared distances in float32
+        if n:
+            assert picks[b].max() < n and sorted(set(picks[b].tolist())) == sorted(set(picks[b, :steps].tolist()))
+    assert (picks[5] == 0).all()
+    # The numpy kernel (numba off) orders points the same way up to rounding: both are farthest-point orders.
+    np.testing.assert_array_equal(plain(farthest_point_sample, points, 512, start=start, counts=counts)[:, 0],
+                                  picks[:, 0])
+
+
+@needs_numba
+def test_row_keys_are_the_torch_keys_and_their_largest_drop():
+    rng = np.random.default_rng(4)
+    points = rng.uniform(0.1, 1.0, (5000, 3)).astype(np.float32)
+    key, ahead, drop = compiled.row_keys(points)
+    expected = points[:, 1] / points[:, 2]
+    np.testing.assert_array_equal(key, expected)
+    assert ahead and drop == pytest.approx(float((np.maximum.accumulate(expected) - expected).max()), rel=1e-6)
+    points[2500, 2] = 0.0
+    assert compiled.row_keys(points)[1] is False
+
+
+@needs_numba
 def test_depth_to_points_matches_the_plain_path(plain):
     from flexlog.geometry import Intrinsics, depth_to_points
 

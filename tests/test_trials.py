@@ -260,3 +260,13 @@ def test_a_click_scene_ends_when_nothing_is_left_to_click():
     assert trials.nothing_to_click(ClickState(attempt=2, label=-1), 3, states) == ""  # not yet asked for attempt 3
     assert trials.nothing_to_click(ClickState(), 0, states) == ""  # the first click is not made yet
 
+
+
+def test_torch_threads_leave_the_cores_to_the_compiled_kernels_except_for_the_full_grid(monkeypatch):
+    from experiments import pipeline
+
+    monkeypatch.setattr(pipeline.os, "cpu_count", lambda: 8)
+    assert pipeline.torch_threads("heatmap") == 1
+    assert pipeline.torch_threads("uniform") == 8
+    assert pipeline.torch_threads("uniform", workers=3) == 2
+    assert pipeline.torch_threads("uniform", workers=16) == 1
