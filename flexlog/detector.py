@@ -66,6 +66,10 @@ class FlexLoGConfig:
     # centres outside it are dropped, so fixtures (the robot, a bin and what lies in it) are never grasp
     # candidates. Empty: no box.
     workspace: list[float] = field(default_factory=list)
+    # When heatmap guidance ends without a grasp, detect again on the full uniform grid (about 1 s on 2 cores).
+    # With one or two objects left, all K peaks can fall on the table or off the objects' graspable parts (the
+    # trials' scenes that ended with 2-3 such misses in a row). Target guidance (click, box, mask) never falls back.
+    fallback_uniform: bool = True
 
     def __post_init__(self):
         if self.workspace and (len(self.workspace) != 6 or any(self.workspace[2 * i] >= self.workspace[2 * i + 1]
@@ -88,6 +92,9 @@ class Detection:
     guidance_heatmap: np.ndarray | None = None  # (H, W) float32 of the heatmap guidance network
     n_regions: int = 0
     timings: dict[str, float] = field(default_factory=dict)
+    # Set when the uniform fallback ran: why the heatmap pass found no grasp ("" otherwise). reason, heatmap,
+    # n_regions and timings are then the fallback's; timings["heatmap_pass"] is the first pass's total.
+    fallback_from: str = ""
 
 
 class FlexLoG:
@@ -119,8 +126,24 @@ class FlexLoG:
                X_WC: np.ndarray | None = None, seed: int = 0, rgb: np.ndarray | None = None) -> GraspSet:
         """Ranked grasps (camera frame, or world frame when `X_WC` (4x4) is given); details in `self.last`.
 
-        depth: (H, W) float32 metres; rgb: optional (H, W, 3) uint8 for an RGB-D heatmap network."""
+        depth: (H, W) float32 metres; rgb: optional (H, W, 3) uint8 for an RGB-D heatmap network. Heatmap guidance
+        that finds no grasp falls back to the uniform grid (`FlexLoGConfig.fallback_uniform`)."""
         guidance = guidance if guidance is not None else Uniform()
+        grasps = self._detect(depth, intrinsics, guidance, X_WC, seed, rgb)
+        if len(grasps) == 0 and isinstance(guidance, Heatmap) and self.config.fallback_uniform:
+            first = self.last
+            grasps = self._detect(depth, intrinsics, Uniform(), X_WC, seed, rgb)
+            self.last.fallback_from = first.reason or "no grasp"
+            self.last.guidance_heatmap = first.guidance_heatmap
+            self.last.timings["heatmap_pass"] = first.timings.get("total", 0.0)
+            self.last.timings["total"] += self.last.timings["heatmap_pass"]
+            if len(grasps) == 0:
+                self.last.reason = f"{self.last.reason} (also on the uniform grid after heatmap guidance: " \
+                                   f"{self.last.fallback_from})"
+        return grasps
+
+    def _detect(self, depth: np.ndarray, intrinsics: Intrinsics, guidance: GuidanceRequest,
+                X_WC: np.ndarray | None, seed: int, rgb: np.ndarray | None) -> GraspSet:
         cfg = self.config
         timings: dict[str, float] = {}
         clock = time.perf_counter()

@@ -38,6 +38,12 @@ class PickConfig:
     """Settings of grasp selection and execution."""
 
     max_candidates: int = 20  # ranked grasps tried per attempt
+    # Among those, grasps that approach within `prefer_tilt_deg` of straight down and open at most `prefer_width`
+    # are tried first (each group in rank order). In 711 executed FlexLoG attempts of earlier trial runs, grasps
+    # tilted more than 46 deg succeeded in 74 % (87 attempts) and those opening 8 cm or more (the stroke is 8.5)
+    # in 71 % (66), against 87-91 % for the rest: they scrape or push the object on the way in.
+    prefer_tilt_deg: float = 45.0
+    prefer_width: float = 0.08
     pregrasp_distance: float = 0.08  # m back along the approach
     lift_height: float = 0.15  # m straight up after closing
     # Observed points less than this above the table top (z = 0) are the table: the approach and lift sweeps
@@ -68,6 +74,8 @@ class PickConfig:
 
         check(self.max_candidates >= 1 and self.max_attempts >= 1 and self.sweep_min_points >= 1,
               "max_candidates, max_attempts and sweep_min_points must be >= 1")
+        check(0.0 <= self.prefer_tilt_deg <= 180.0, f"prefer_tilt_deg must be in [0, 180], got {self.prefer_tilt_deg}")
+        check(self.prefer_width > 0.0, f"prefer_width must be > 0, got {self.prefer_width}")
         check(0.0 <= self.table_band <= 0.05, f"table_band must be in [0, 0.05] m, got {self.table_band}")
         check(gripper_model.FORCE_MIN <= self.grip_force <= gripper_model.FORCE_MAX,
               f"grip_force must be in [{gripper_model.FORCE_MIN}, {gripper_model.FORCE_MAX}] N, got {self.grip_force}")
@@ -131,6 +139,15 @@ def _sweep_collides(grasps_W: GraspSet, i: int, points: PointChecker, direction:
     return bool((points.check(sweep, min_between=0).n_colliding >= min_points).any())
 
 
+def preferred_order(grasps_W: GraspSet, n: int, config: PickConfig) -> np.ndarray:
+    """Indices of the first n ranked grasps, those within `config.prefer_tilt_deg` of a straight-down approach and
+    `config.prefer_width` first, each group in rank order."""
+    approach_z = grasps_W.R[:n, 2, 0]  # world z of the approach axis (-1: straight down)
+    upright = approach_z <= -np.cos(np.deg2rad(config.prefer_tilt_deg))
+    preferred = upright & (grasps_W.width[:n] <= config.prefer_width)
+    return np.argsort(~preferred, kind="stable")
+
+
 def select_and_plan(grasps_W: GraspSet, q_now: np.ndarray, scene: PlanningScene, points_W: np.ndarray,
                     config: PickConfig) -> SelectionResult:
     """The first ranked grasp with reachable pre-grasp, grasp and lift poses, a collision-free pre-grasp in the
@@ -146,7 +163,7 @@ def select_and_plan(grasps_W: GraspSet, q_now: np.ndarray, scene: PlanningScene,
     n = min(config.max_candidates, len(grasps_W))
     points_W = np.asarray(points_W, dtype=float).reshape(-1, 3)
     above_table = PointChecker(points_W[points_W[:, 2] >= config.table_band])
-    for i in range(n):
+    for tried, i in enumerate(preferred_order(grasps_W, n, config), start=1):
         X_WG = grasps_W.X[i]
         depth = float(grasps_W.depth[i])
         approach = X_WG[:3, 0]
@@ -176,7 +193,7 @@ def select_and_plan(grasps_W: GraspSet, q_now: np.ndarray, scene: PlanningScene,
             fail(f"planning: {result.reason}")
             continue
         return SelectionResult(PickPlan(i, X_WG, float(grasps_W.width[i]), q_pre, ik_grasp.q, ik_lift.q,
-                                        result.path, bool(flip[1, 1] < 0)), "", time.perf_counter() - start, i + 1,
+                                        result.path, bool(flip[1, 1] < 0)), "", time.perf_counter() - start, tried,
                                failures)
     reason = "no grasp found" if len(grasps_W) == 0 else (
         "no feasible grasp: " + ", ".join(f"{k} x{v}" for k, v in sorted(failures.items())))

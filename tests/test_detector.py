@@ -151,3 +151,29 @@ def test_lazy_collision_check_equals_checking_every_grasp_first(detector):
     assert np.all(np.einsum("ki,ki->k", grasps.approach, ray) >= np.cos(np.deg2rad(40.0)) - 1e-9)
     with pytest.raises(ValueError, match="max_approach_deg"):
         FlexLoGConfig(max_approach_deg=0.0)
+
+
+def test_heatmap_guidance_without_a_grasp_falls_back_to_the_uniform_grid():
+    from flexlog.guidance import Heatmap
+
+    _, view, intrinsics = rendered_view()
+    points_C, pixels = depth_to_points(view.depth, intrinsics)
+    p_W = points_C @ view.X_WC[:3, :3].T + view.X_WC[:3, 3]
+    on_objects = p_W[p_W[:, 2] > 0.01]
+    # A heatmap bright only on bare table at least 12 cm from every object point: grasps there hold nothing.
+    far = np.full(len(p_W), np.inf)
+    for chunk in np.array_split(np.arange(len(p_W)), 20):
+        far[chunk] = np.min(np.linalg.norm(p_W[chunk, None, :2] - on_objects[None, ::50, :2], axis=-1), axis=1)
+    table = np.zeros(view.depth.shape, dtype=np.float32)
+    table[pixels[:, 1], pixels[:, 0]] = (far > 0.12) & (p_W[:, 2] < 0.005)
+    shipped = FlexLoG.pretrained()
+    only_heatmap = FlexLoG(shipped.model, lambda depth, intr: table, FlexLoGConfig(fallback_uniform=False))
+    assert len(only_heatmap.detect(view.depth, intrinsics, Heatmap(k=8))) == 0
+    assert only_heatmap.last.reason.startswith("every predicted grasp collides") and not only_heatmap.last.fallback_from
+    det = FlexLoG(shipped.model, lambda depth, intr: table)
+    grasps = det.detect(view.depth, intrinsics, Heatmap(k=8))
+    assert len(grasps) > 0 and det.last.fallback_from.startswith("every predicted grasp collides")
+    assert det.last.n_regions > 100  # the uniform grid's regions
+    assert det.last.timings["total"] > det.last.timings["heatmap_pass"] > 0
+    uniform = FlexLoG(shipped.model).detect(view.depth, intrinsics, Uniform())
+    np.testing.assert_array_equal(grasps.to_rows(), uniform.to_rows())

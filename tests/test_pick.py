@@ -99,7 +99,31 @@ def test_sweep_takes_noisy_table_points_as_the_table_and_lets_a_graze_by():
     assert hit.plan is None and "sweeps the gripper through observed points x1" in hit.reason
 
 
+def test_upright_grasps_that_open_less_than_the_stroke_are_tried_first():
+    from scipy.spatial.transform import Rotation
+
+    from flexlog.grasp import GraspSet
+    from planning.collision import PlanningScene
+    from planning.pick import preferred_order, select_and_plan
+
+    down = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]])  # approach -z
+    tilted = Rotation.from_euler("y", 60, degrees=True).as_matrix() @ down  # 60 deg off straight down
+    R = np.stack([tilted, down, down, Rotation.from_euler("y", 30, degrees=True).as_matrix() @ down])
+    t = [[0.5, 0.0, 0.05], [0.5, 0.1, 0.05], [0.5, -0.1, 0.05], [0.45, 0.0, 0.05]]
+    grasps = GraspSet(R, t, [0.04, 0.082, 0.04, 0.05], [0.02] * 4, score=[0.9, 0.8, 0.7, 0.6], frame="W")
+    np.testing.assert_array_equal(preferred_order(grasps, 4, PickConfig()), [2, 3, 0, 1])
+    np.testing.assert_array_equal(preferred_order(grasps, 2, PickConfig()), [0, 1])  # none of the top 2
+    np.testing.assert_array_equal(preferred_order(grasps, 4, PickConfig(prefer_tilt_deg=180.0, prefer_width=0.09)),
+                                  [0, 1, 2, 3])
+    scenario = load_scenario("empty")
+    scene = PlanningScene.build(scenario, np.zeros((0, 3)), 0.02)
+    result = select_and_plan(grasps, np.asarray(scenario.robot.q0), scene, np.zeros((0, 3)), PickConfig())
+    assert result.plan is not None and result.plan.grasp_index == 2 and result.tried == 1
+
+
 def test_bad_pick_config_names_the_field():
+    with pytest.raises(ValueError, match="prefer_tilt_deg"):
+        PickConfig(prefer_tilt_deg=200.0)
     with pytest.raises(ValueError, match="PickConfig.table_band"):
         PickConfig(table_band=-0.01)
     with pytest.raises(ValueError, match="PickConfig.grip_force"):
