@@ -10,12 +10,12 @@ folder) are poured from a shaken box (`cluttered`, and `click`) or laid out in e
 robot then perceives, picks and drops into the bin again and again. The scene ends when no object is left on the
 table, after `max_failures_in_a_row` (3) failures in a row, or after ceil(attempts_factor x objects) attempts
 (1.5 x). An attempt succeeds when the object it grasped ends in the bin; in `click`, a scripted user
-(`experiments.clicker`) clicks the graspable part of a random visible object before each attempt, the click is
-the detector's guidance, and only that object in the bin counts; a `click` scene also ends when objects are left
-on the table but the user can see none of them ("nothing left to click": no attempt is charged for it). Every
-attempt records why it failed (the controller's reason: no grasp found, IK / planning failed, empty grasp,
-slipped; or the judge's: object dropped outside the bin, wrong object) and which objects it knocked off the
-table.
+(`experiments.clicker`) clicks the graspable part of a random visible object on the table inside the robot's
+workspace before each attempt, the click is the detector's guidance, and only that object in the bin counts; a
+`click` scene also ends when objects are left on the table but the user can see none of them inside the
+workspace ("nothing left to click": no attempt is charged for it). Every attempt records why it failed (the
+controller's reason: no grasp found, IK / planning failed, empty grasp, slipped; or the judge's: object dropped
+outside the bin, wrong object) and which objects it knocked off the table.
 
 Ground truth (object poses, the label image for the scripted user) serves the judge and the user only; the robot
 sees the depth image, the camera pose, its joint state and the static environment.
@@ -208,6 +208,20 @@ def classify(p_W: np.ndarray) -> str:
     return "table" if on else "off"
 
 
+def clickable_in(scenario):
+    """The scripted user's test of an object position: on the table and inside the robot's workspace (the
+    detector's box, `experiments.pipeline.station_workspace`). An object dropped or pushed beside the bin stays on
+    the table, so its scene is not cleared, but nobody asks the robot for it."""
+    from experiments.pipeline import station_workspace
+
+    box = np.asarray(station_workspace(scenario)).reshape(3, 2)
+
+    def clickable(p_W: np.ndarray) -> bool:
+        return classify(p_W) == "table" and bool(np.all((box[:, 0] <= p_W) & (p_W <= box[:, 1])))
+
+    return clickable
+
+
 def judge(report, before: dict, after: dict, positions: dict, target: str | None) -> tuple[str, str, str | None]:
     """(outcome 'success' / 'failure', reason, the object the grasp was on) of one controller report.
     before / after: object name -> 'bin' / 'table' / 'off'; positions: name -> position before the attempt."""
@@ -291,7 +305,7 @@ def _simulate(config, job, scene_dir: Path, base: dict, records: list, emit, use
     if job.setting == "click":
         cam = scenario.camera
         clicker = ScriptedClicker(cam.width, cam.height, object_labels=[], q_home=scenario.robot.q0, seed=job.seed,
-                                  clickable=lambda p_W: classify(p_W) == "table")
+                                  clickable=clickable_in(scenario))
     diagram, parts = build_pipeline(pipeline_config, meshcat=meshcat, scene=scene, guidance_system=clicker)
     station_parts = parts.station_parts
     plant = station_parts.plant
@@ -401,7 +415,7 @@ def nothing_to_click(click, judged: int, states: dict[str, str]) -> str:
     if click.attempt != judged or click.label >= 0:
         return ""
     left = sum(s == "table" for s in states.values())
-    return f"nothing left to click ({left} object{'s' * (left != 1)} on the table, none visible)"
+    return f"nothing left to click ({left} object{'s' * (left != 1)} on the table, none visible inside the workspace)"
 
 
 def _robot_bodies_to_watch(plant, station_parts) -> dict[int, str]:

@@ -1,4 +1,5 @@
-"""Compiled CPU kernels (numba) for the hot loops: the depth image's back-projection and workspace mask, the ball
+"""Compiled CPU kernels (numba) for the hot loops: the depth image's back-projection and workspace mask, the heatmap
+guidance's per-cell peaks, the ball
 query of the regions and its row ranges, the farthest point sampling of the regions, the k nearest neighbours and
 the neighbour max-pool of the Local Grasp model, and the gripper-box point counts of `flexlog.gripper.check_grasps`.
 
@@ -303,6 +304,54 @@ def in_box(points: np.ndarray, R: np.ndarray, t: np.ndarray, lo: np.ndarray, hi:
 
 
 # ----------------------------------------------------------------------------------------------------------------
+# Heatmap peaks
+
+
+@njit(cache=True, parallel=True)
+def _cell_argmax(image, allowed, restricted, c, arg, best):
+    """For each c x c cell (ci, cj) of image (H, W) float32 padded with -inf to whole cells: best[ci, cj] = its max
+    over the pixels that are allowed (all when not restricted; -inf elsewhere), arg = the row-major index within the
+    cell of the first pixel holding it (0 when the cell has only -inf), as numpy's argmax over the cell."""
+    H, W = image.shape
+    Hc, Wc = best.shape
+    for cell in prange(Hc * Wc):
+        ci, cj = cell // Wc, cell % Wc
+        top = -np.inf
+        at = 0
+        for r in range(c):
+            y = ci * c + r
+            if y >= H:
+                break
+            for q in range(c):
+                x = cj * c + q
+                if x >= W:
+                    break
+                if restricted and not allowed[y, x]:
+                    continue
+                v = image[y, x]
+                if v > top:
+                    top = v
+                    at = r * c + q
+        best[ci, cj] = top
+        arg[ci, cj] = at
+
+
+def cell_argmax(image: np.ndarray, allowed: np.ndarray | None, c: int) -> tuple[np.ndarray, np.ndarray]:
+    """(arg, best), each (ceil(H / c), ceil(W / c)): the per-cell arg-max (row-major index within the cell) and max
+    of image (H, W) float32 over the allowed pixels ((H, W) bool; None: all), -inf padding beyond the image."""
+    H, W = image.shape
+    shape = (-(-H // c), -(-W // c))
+    arg = np.zeros(shape, dtype=np.int64)
+    best = np.empty(shape, dtype=np.float32)
+    restricted = allowed is not None
+    with _LOCK:
+        _cell_argmax(np.ascontiguousarray(image, dtype=np.float32),
+                     np.ascontiguousarray(allowed) if restricted else np.zeros((1, 1), np.bool_), restricted, int(c),
+                     arg, best)
+    return arg, best
+
+
+# ----------------------------------------------------------------------------------------------------------------
 # Ball query
 
 
@@ -417,6 +466,7 @@ def warm_up() -> None:
     smallest_k(np.zeros((1, 2, 4), dtype=np.float32), 2)
     fps(np.zeros((1, 2, 3), np.float32), 2, 2, np.zeros(1, np.int64), np.full(1, 2, np.int64))
     row_keys(np.ones((2, 3), np.float32))
+    cell_argmax(np.zeros((3, 3), np.float32), np.ones((3, 3), np.bool_), 2)
     backproject_valid(np.ones((1, 1), np.float32), np.zeros(1, np.float32), np.zeros(1, np.float32),
                       np.ones(1, np.int64))
     in_box(np.zeros((1, 3), np.float32), np.eye(3), np.zeros(3), -np.ones(3), np.ones(3))

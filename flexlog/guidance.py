@@ -39,6 +39,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from flexlog import compiled
 from flexlog.geometry import DepthError, Intrinsics, backproject, check_depth, valid_depth_mask
 
 DEFAULT_TARGET_CENTRES = 48  # centres for box / mask guidance when max_centres is not given
@@ -305,16 +306,19 @@ def _heatmap(request: Heatmap, depth, valid, intrinsics: Intrinsics, model, max_
     heatmap = _run_heatmap_model(model, depth, intrinsics, rgb)
     k = request.k if max_centres is None else min(request.k, max_centres)
     blurred = cv2.GaussianBlur(heatmap, (0, 0), HEATMAP_BLUR_SIGMA_PX, borderType=cv2.BORDER_REPLICATE)
-    if restricted:
-        blurred[~valid] = -np.inf
     c = request.cell_px
     H, W = heatmap.shape
     Hc, Wc = -(-H // c), -(-W // c)
-    padded = np.full((Hc * c, Wc * c), -np.inf, dtype=np.float32)
-    padded[:H, :W] = blurred
-    cells = padded.reshape(Hc, c, Wc, c).transpose(0, 2, 1, 3).reshape(Hc * Wc, c * c)
-    arg = cells.argmax(axis=1)
-    best = cells[np.arange(len(cells)), arg]
+    if compiled.enabled():  # one pass (the plain path below copies the image twice)
+        arg, best = (a.ravel() for a in compiled.cell_argmax(blurred, valid if restricted else None, c))
+    else:
+        if restricted:
+            blurred[~valid] = -np.inf
+        padded = np.full((Hc * c, Wc * c), -np.inf, dtype=np.float32)
+        padded[:H, :W] = blurred
+        cells = padded.reshape(Hc, c, Wc, c).transpose(0, 2, 1, 3).reshape(Hc * Wc, c * c)
+        arg = cells.argmax(axis=1)
+        best = cells[np.arange(len(cells)), arg]
     order = np.argsort(-best, kind="stable")
     order = order[np.isfinite(best[order])]  # cells without an allowed pixel
     cell_v, cell_u = np.divmod(order, Wc)

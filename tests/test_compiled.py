@@ -84,6 +84,31 @@ def test_fps_kernel_gives_the_torch_loops_picks_with_starts_and_padding(plain):
 
 
 @needs_numba
+def test_heatmap_peaks_match_the_plain_path_with_and_without_allowed_pixels(plain):
+    from flexlog.geometry import Intrinsics
+    from flexlog.guidance import Heatmap, select_centres
+
+    rng = np.random.default_rng(6)
+    intrinsics = Intrinsics(203, 117, 150.0, 150.0, 101.0, 58.0)  # not a whole number of cells either way
+    depth = rng.uniform(0.5, 0.9, (117, 203)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.1] = 0.0
+    heatmap = rng.random(depth.shape).astype(np.float32)
+    heatmap[:40, :60] = 0.0  # flat: ties go to the first pixel of a cell
+    allowed = rng.random(depth.shape) < 0.7
+    allowed[60:, 100:] = False  # whole cells without an allowed pixel
+    for mask in (None, allowed):
+        args = (Heatmap(k=60), depth, intrinsics)
+        kwargs = dict(heatmap_model=lambda d, i: heatmap, allowed=mask)
+        fast, slow = select_centres(*args, **kwargs), plain(select_centres, *args, **kwargs)
+        assert len(fast.pixels) == 60
+        np.testing.assert_array_equal(fast.pixels, slow.pixels)
+        np.testing.assert_array_equal(fast.points_C, slow.points_C)
+    arg, best = compiled.cell_argmax(heatmap, None, 8)
+    assert arg.shape == best.shape == (15, 26) and best[0, 0] == 0.0 and arg[0, 0] == 0
+    assert best[-1, -1] == heatmap[112:, 200:].max()
+
+
+@needs_numba
 def test_row_keys_are_the_torch_keys_and_their_largest_drop():
     rng = np.random.default_rng(4)
     points = rng.uniform(0.1, 1.0, (5000, 3)).astype(np.float32)

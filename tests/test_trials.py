@@ -255,7 +255,7 @@ def test_a_click_scene_ends_when_nothing_is_left_to_click():
 
     states = {"00:a": "bin", "01:b": "table", "02:c": "table"}
     assert trials.nothing_to_click(ClickState(attempt=3, label=-1), 3, states) == \
-        "nothing left to click (2 objects on the table, none visible)"
+        "nothing left to click (2 objects on the table, none visible inside the workspace)"
     assert trials.nothing_to_click(ClickState(attempt=3, label=7), 3, states) == ""  # a target was clicked
     assert trials.nothing_to_click(ClickState(attempt=2, label=-1), 3, states) == ""  # not yet asked for attempt 3
     assert trials.nothing_to_click(ClickState(), 0, states) == ""  # the first click is not made yet
@@ -270,3 +270,17 @@ def test_torch_threads_leave_the_cores_to_the_compiled_kernels_except_for_the_fu
     assert pipeline.torch_threads("uniform") == 8
     assert pipeline.torch_threads("uniform", workers=3) == 2
     assert pipeline.torch_threads("uniform", workers=16) == 1
+
+
+def test_the_scripted_user_clicks_only_objects_on_the_table_inside_the_workspace():
+    from experiments.pipeline import station_workspace
+    from station.scenario import load_scenario
+    from station.station import X_WBIN
+
+    scenario = load_scenario("demo")
+    x0, x1, y0, y1, _, _ = station_workspace(scenario)
+    clickable = trials.clickable_in(scenario)
+    assert clickable(np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.02]))
+    assert not clickable(np.array([(x0 + x1) / 2, y0 - 0.01, 0.02]))  # on the table, beside the bin
+    assert trials.classify(np.array([(x0 + x1) / 2, y0 - 0.01, 0.02])) == "table"
+    assert not clickable(X_WBIN.translation() + np.array([0.0, 0.0, 0.03]))  # in the bin
