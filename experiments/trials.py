@@ -498,8 +498,20 @@ def _append(path: Path, record: dict) -> None:
         f.flush()
 
 
+class OrphanedWorker(BaseException):
+    """A worker process whose run was killed (a BaseException: no scene's error handler records it)."""
+
+
+def _append_while_parent(path: Path, record: dict, parent: int) -> None:
+    """`_append`, unless the run that started this worker is gone: a worker process outlives a parent killed by a
+    signal and would go on appending its scene to a results file that a later run (`--resume`) now owns."""
+    if os.getppid() != parent:
+        raise OrphanedWorker(f"the trial run (pid {parent}) is gone; record not written")
+    _append(path, record)
+
+
 def _worker(args) -> list[dict]:
-    config_text, job, out, replay, workers = args
+    config_text, job, out, replay, workers, parent = args
     config = yaml_load_typed(schema=TrialsConfig, data=config_text, defaults=TrialsConfig())
     results = Path(out) / "results.jsonl"
     import torch
@@ -507,7 +519,11 @@ def _worker(args) -> list[dict]:
     from experiments.pipeline import torch_threads
 
     torch.set_num_threads(torch_threads(config.guidance, workers))
-    return run_scene(config, job, Path(out), emit=lambda r: _append(results, r), use_meshcat=replay)
+    try:
+        return run_scene(config, job, Path(out), emit=lambda r: _append_while_parent(results, r, parent),
+                         use_meshcat=replay)
+    except OrphanedWorker:
+        os._exit(1)  # nobody is left to return records to
 
 
 def run(config: TrialsConfig, out: str | os.PathLike, workers: int = 1, resume: bool = False,
@@ -556,7 +572,7 @@ def run(config: TrialsConfig, out: str | os.PathLike, workers: int = 1, resume: 
 
             text = yaml_dump_typed(config)
             ctx = multiprocessing.get_context("spawn")
-            jobs = [(text, j, str(out), config.replay, workers) for j in todo]
+            jobs = [(text, j, str(out), config.replay, workers, os.getpid()) for j in todo]
             with ctx.Pool(workers) as pool:
                 for records in pool.imap_unordered(_worker, jobs):
                     for r in records:

@@ -284,3 +284,13 @@ def test_the_scripted_user_clicks_only_objects_on_the_table_inside_the_workspace
     assert not clickable(np.array([(x0 + x1) / 2, y0 - 0.01, 0.02]))  # on the table, beside the bin
     assert trials.classify(np.array([(x0 + x1) / 2, y0 - 0.01, 0.02])) == "table"
     assert not clickable(X_WBIN.translation() + np.array([0.0, 0.0, 0.03]))  # in the bin
+
+
+def test_a_worker_whose_run_is_gone_writes_no_more_records(tmp_path):
+    import os
+
+    results = tmp_path / "results.jsonl"
+    trials._append_while_parent(results, {"type": "attempt", "n": 1}, os.getppid())
+    with pytest.raises(trials.OrphanedWorker, match="is gone"):
+        trials._append_while_parent(results, {"type": "attempt", "n": 2}, os.getppid() + 100000)
+    assert [json.loads(line)["n"] for line in results.read_text().splitlines()] == [1]
