@@ -150,7 +150,8 @@ def preferred_order(grasps_W: GraspSet, n: int, config: PickConfig) -> np.ndarra
 
 def select_and_plan(grasps_W: GraspSet, q_now: np.ndarray, scene: PlanningScene, points_W: np.ndarray,
                     config: PickConfig) -> SelectionResult:
-    """The first ranked grasp with reachable pre-grasp, grasp and lift poses, a collision-free pre-grasp in the
+    """The first of the top `config.max_candidates` grasps, in `preferred_order` (upright ones first, each group in
+    rank order), with reachable pre-grasp, grasp and lift poses, a collision-free pre-grasp in the
     planning scene, an approach and lift that sweep the gripper through no observed point, and an OMPL plan to
     the pre-grasp. The final approach is checked with the gripper boxes against the observed points rather than
     with the planning scene, whose voxels include the target itself."""
