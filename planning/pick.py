@@ -44,6 +44,10 @@ class PickConfig:
     # in 71 % (66), against 87-91 % for the rest: they scrape or push the object on the way in.
     prefer_tilt_deg: float = 45.0
     prefer_width: float = 0.08
+    # Grasps within this distance (m) and angle of one that closed on nothing or slipped since the last object
+    # went into the bin are tried last: the same view gives the same detection, and the same grasp fails again.
+    avoid_failed_distance: float = 0.02
+    avoid_failed_angle_deg: float = 30.0
     pregrasp_distance: float = 0.08  # m back along the approach
     lift_height: float = 0.15  # m straight up after closing
     # Observed points less than this above the table top (z = 0) are the table: the approach and lift sweeps
@@ -76,6 +80,8 @@ class PickConfig:
               "max_candidates, max_attempts and sweep_min_points must be >= 1")
         check(0.0 <= self.prefer_tilt_deg <= 180.0, f"prefer_tilt_deg must be in [0, 180], got {self.prefer_tilt_deg}")
         check(self.prefer_width > 0.0, f"prefer_width must be > 0, got {self.prefer_width}")
+        check(self.avoid_failed_distance >= 0.0 and 0.0 <= self.avoid_failed_angle_deg <= 180.0,
+              "avoid_failed_distance must be >= 0 and avoid_failed_angle_deg in [0, 180]")
         check(0.0 <= self.table_band <= 0.05, f"table_band must be in [0, 0.05] m, got {self.table_band}")
         check(gripper_model.FORCE_MIN <= self.grip_force <= gripper_model.FORCE_MAX,
               f"grip_force must be in [{gripper_model.FORCE_MIN}, {gripper_model.FORCE_MAX}] N, got {self.grip_force}")
@@ -139,22 +145,32 @@ def _sweep_collides(grasps_W: GraspSet, i: int, points: PointChecker, direction:
     return bool((points.check(sweep, min_between=0).n_colliding >= min_points).any())
 
 
-def preferred_order(grasps_W: GraspSet, n: int, config: PickConfig) -> np.ndarray:
-    """Indices of the first n ranked grasps, those within `config.prefer_tilt_deg` of a straight-down approach and
-    `config.prefer_width` first, each group in rank order."""
-    approach_z = grasps_W.R[:n, 2, 0]  # world z of the approach axis (-1: straight down)
-    upright = approach_z <= -np.cos(np.deg2rad(config.prefer_tilt_deg))
+def preferred_order(grasps_W: GraspSet, n: int, config: PickConfig, avoid=()) -> np.ndarray:
+    """Indices of the first n ranked grasps: those within `config.prefer_tilt_deg` of a straight-down approach and
+    `config.prefer_width` first, then the others, then those near a grasp of `avoid` (world 4x4 poses of grasps
+    that failed: within `avoid_failed_distance` and with approach and closing axes within
+    `avoid_failed_angle_deg`, either jaw order); each group in rank order."""
+    R, t = grasps_W.R[:n], grasps_W.t[:n]
+    upright = R[:, 2, 0] <= -np.cos(np.deg2rad(config.prefer_tilt_deg))  # world z of the approach axis
     preferred = upright & (grasps_W.width[:n] <= config.prefer_width)
-    return np.argsort(~preferred, kind="stable")
+    near = np.zeros(len(R), dtype=bool)
+    cos_limit = np.cos(np.deg2rad(config.avoid_failed_angle_deg))
+    for X in avoid:
+        X = np.asarray(X, dtype=float)
+        close = np.linalg.norm(t - X[:3, 3], axis=1) <= config.avoid_failed_distance
+        same_approach = R[:, :, 0] @ X[:3, 0] >= cos_limit
+        same_closing = np.abs(R[:, :, 1] @ X[:3, 1]) >= cos_limit
+        near |= close & same_approach & same_closing
+    return np.argsort(2 * near + ~preferred, kind="stable")
 
 
 def select_and_plan(grasps_W: GraspSet, q_now: np.ndarray, scene: PlanningScene, points_W: np.ndarray,
-                    config: PickConfig) -> SelectionResult:
-    """The first of the top `config.max_candidates` grasps, in `preferred_order` (upright ones first, each group in
-    rank order), with reachable pre-grasp, grasp and lift poses, a collision-free pre-grasp in the
-    planning scene, an approach and lift that sweep the gripper through no observed point, and an OMPL plan to
-    the pre-grasp. The final approach is checked with the gripper boxes against the observed points rather than
-    with the planning scene, whose voxels include the target itself."""
+                    config: PickConfig, avoid=()) -> SelectionResult:
+    """The first of the top `config.max_candidates` grasps, in `preferred_order` (upright ones first, those near a
+    failed grasp of `avoid` last, each group in rank order), with reachable pre-grasp, grasp and lift poses, a
+    collision-free pre-grasp in the planning scene, an approach and lift that sweep the gripper through no
+    observed point, and an OMPL plan to the pre-grasp. The final approach is checked with the gripper boxes
+    against the observed points rather than with the planning scene, whose voxels include the target itself."""
     start = time.perf_counter()
     failures: dict[str, int] = {}
 
@@ -164,7 +180,7 @@ def select_and_plan(grasps_W: GraspSet, q_now: np.ndarray, scene: PlanningScene,
     n = min(config.max_candidates, len(grasps_W))
     points_W = np.asarray(points_W, dtype=float).reshape(-1, 3)
     above_table = PointChecker(points_W[points_W[:, 2] >= config.table_band])
-    for tried, i in enumerate(preferred_order(grasps_W, n, config), start=1):
+    for tried, i in enumerate(preferred_order(grasps_W, n, config, avoid), start=1):
         X_WG = grasps_W.X[i]
         depth = float(grasps_W.depth[i])
         approach = X_WG[:3, 0]
@@ -234,6 +250,8 @@ class _Mode:
     obstacles: np.ndarray | None = None
     points: np.ndarray | None = None
     failures_in_a_row: int = 0
+    # World poses of the grasps that closed on nothing or slipped since the last object went into the bin.
+    failed_grasps: tuple = ()
 
 
 class PickAndPlaceController(LeafSystem):
@@ -320,6 +338,10 @@ class PickAndPlaceController(LeafSystem):
             report = mode.current or AttemptReport(attempt=mode.attempt)
             report.outcome, report.reason, report.end_time = outcome, reason, t
             mode.reports.append(report)
+            if outcome == "released":
+                mode.failed_grasps = ()
+            elif mode.plan is not None and reason.startswith(("empty grasp", "grasp slipped")):
+                mode.failed_grasps = mode.failed_grasps + (mode.plan.X_WG,)
             mode.current, mode.plan = None, None
             mode.failures_in_a_row = 0 if outcome == "released" else mode.failures_in_a_row + 1
             mode.attempt += 1
@@ -405,7 +427,7 @@ class PickAndPlaceController(LeafSystem):
         obstacles = obstacle_boxes(points_W, cfg.collision)
         mode.points, mode.obstacles = points_W, obstacles
         scene = PlanningScene.build(self._scenario, obstacles, cfg.collision.voxel, config=cfg.collision)
-        selection = select_and_plan(grasps, q_now, scene, points_W, cfg)
+        selection = select_and_plan(grasps, q_now, scene, points_W, cfg, avoid=mode.failed_grasps)
         reason = selection.reason
         if len(grasps) == 0 and self._detection_reason.HasValue(context):
             why = self._detection_reason.Eval(context)

@@ -115,10 +115,24 @@ def test_upright_grasps_that_open_less_than_the_stroke_are_tried_first():
     np.testing.assert_array_equal(preferred_order(grasps, 2, PickConfig()), [0, 1])  # none of the top 2
     np.testing.assert_array_equal(preferred_order(grasps, 4, PickConfig(prefer_tilt_deg=180.0, prefer_width=0.09)),
                                   [0, 1, 2, 3])
+    # A grasp that failed: the same pose (either jaw order), 1 cm off, goes last; 5 cm off, or turned 90 deg, not.
+    failed = grasps.X[2].copy()
+    failed[:3, 3] += [0.01, 0.0, 0.0]
+    flipped = failed.copy()
+    flipped[:3, 1:3] *= -1.0
+    np.testing.assert_array_equal(preferred_order(grasps, 4, PickConfig(), avoid=[flipped]), [3, 0, 1, 2])
+    turned = failed.copy()
+    turned[:3, 1:3] = turned[:3, [2, 1]] * [1.0, -1.0]  # closing axis turned 90 deg about the approach
+    far = failed.copy()
+    far[:3, 3] += [0.04, 0.0, 0.0]
+    np.testing.assert_array_equal(preferred_order(grasps, 4, PickConfig(), avoid=[turned, far]), [2, 3, 0, 1])
     scenario = load_scenario("empty")
     scene = PlanningScene.build(scenario, np.zeros((0, 3)), 0.02)
     result = select_and_plan(grasps, np.asarray(scenario.robot.q0), scene, np.zeros((0, 3)), PickConfig())
     assert result.plan is not None and result.plan.grasp_index == 2 and result.tried == 1
+    again = select_and_plan(grasps, np.asarray(scenario.robot.q0), scene, np.zeros((0, 3)), PickConfig(),
+                            avoid=[result.plan.X_WG])
+    assert again.plan is not None and again.plan.grasp_index == 3
 
 
 def test_bad_pick_config_names_the_field():
