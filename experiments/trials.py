@@ -598,9 +598,11 @@ def _run_ray(config, jobs, out: Path, address: str, results: Path, tally) -> Non
 
         import torch
 
-        torch.set_num_threads(1)  # one core per task (num_cpus=1), as torch_threads gives with a worker per core
+        from experiments.pipeline import torch_threads
+
+        cfg = yaml_load_typed(schema=TrialsConfig, data=text, defaults=TrialsConfig())
+        torch.set_num_threads(torch_threads(cfg.guidance, workers=os.cpu_count() or 1))  # one core per task
         with tempfile.TemporaryDirectory() as tmp:  # the node writes locally; records and files come back
-            cfg = yaml_load_typed(schema=TrialsConfig, data=text, defaults=TrialsConfig())
             records = run_scene(cfg, job, Path(tmp), use_meshcat=cfg.replay)
             files = {str(p.relative_to(tmp)): p.read_bytes() for p in Path(tmp).rglob("*") if p.is_file()}
             return records, files

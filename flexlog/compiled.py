@@ -1,7 +1,7 @@
 """Compiled CPU kernels (numba) for the hot loops: the depth image's back-projection and workspace mask, the heatmap
-guidance's per-cell peaks, the ball
-query of the regions and its row ranges, the farthest point sampling of the regions, the k nearest neighbours and
-the neighbour max-pool of the Local Grasp model, and the gripper-box point counts of `flexlog.gripper.check_grasps`.
+guidance's per-cell peaks, the ball query of the regions and its row ranges, the farthest point sampling of the
+regions, the k nearest neighbours and the neighbour max-pool of the Local Grasp model, and the gripper-box point
+counts of `flexlog.gripper.check_grasps`.
 
 The optional fast backend of `flexlog.pointops` and `flexlog.gripper` (STYLE.md: every point op keeps its plain
 torch / numpy path, and these kernels give the same results). `AVAILABLE` is False when numba cannot be imported
@@ -377,7 +377,6 @@ def row_keys(points: np.ndarray) -> tuple[np.ndarray, bool, float]:
     key = np.empty(len(points), dtype=points.dtype)
     ok, drop = _row_keys(points, key)
     return key, bool(ok), float(drop)
-
 
 
 @njit(cache=True)
