@@ -55,15 +55,18 @@ class PipelineParts:
     controller: PickAndPlaceController
 
 
-def station_workspace(scenario: Scenario, margin: float = 0.15) -> list[float]:
-    """The detector's workspace box in the world (FlexLoGConfig.workspace): the clutter region grown by `margin`,
-    kept off the drop bin and the robot's base, up to 0.4 m above the table. Static environment only."""
+def station_workspace(scenario: Scenario, margin: float = 0.2) -> list[float]:
+    """The detector's workspace box in the world (FlexLoGConfig.workspace): the clutter region grown by `margin`, up
+    to 0.4 m above the table, from x = 0.15 on: clear of the robot's base and of the drop bin, whose walls end at x
+    = 0.14 (so the box needs no cut in y beside the bin). Static environment only. With the default scenario's clutter
+    region the box is x 0.15-0.9, |y| <= 0.43; IK reaches each point of it, on the table, upright (beyond x = 0.8
+    only near y = 0) or tilted 30 deg away from the base (beyond x = 0.25 everywhere)."""
     from station.station import BIN_INNER, X_WBIN
 
     (cx, cy), (ex, ey) = scenario.clutter.center, scenario.clutter.extent
-    x0, x1, y0, y1 = cx - ex / 2 - margin, cx + ex / 2 + margin, cy - ey / 2 - margin, cy + ey / 2 + margin
-    bin_y = X_WBIN.translation()[1] + BIN_INNER[1] / 2 + 0.02  # the bin's far wall (it sits at -y)
-    return [max(x0, 0.15), x1, max(y0, bin_y), y1, -0.05, 0.4]
+    bin_x = X_WBIN.translation()[0] + BIN_INNER[0] / 2 + 0.02  # past the bin's +x wall
+    return [max(cx - ex / 2 - margin, bin_x), cx + ex / 2 + margin, cy - ey / 2 - margin, cy + ey / 2 + margin,
+            -0.05, 0.4]
 
 
 def torch_threads(guidance: str, workers: int = 1) -> int:

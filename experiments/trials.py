@@ -8,14 +8,15 @@ settings (Section V-C, Table IV), with the full stack (station, detector block, 
 Protocol, per scene: `objects` objects (drawn between the two bounds, seeded) of the split (or of the user's mesh
 folder) are poured from a shaken box (`cluttered`, and `click`) or laid out in everyday poses (`arranged`). The
 robot then perceives, picks and drops into the bin again and again. The scene ends when no object is left on the
-table, after `max_failures_in_a_row` (3) failures in a row, or after ceil(attempts_factor x objects) attempts
-(1.5 x). An attempt succeeds when the object it grasped ends in the bin; in `click`, a scripted user
-(`experiments.clicker`) clicks the graspable part of a random visible object on the table inside the robot's
-workspace before each attempt, the click is the detector's guidance, and only that object in the bin counts; a
-`click` scene also ends when objects are left on the table but the user can see none of them inside the
-workspace ("nothing left to click": no attempt is charged for it). Every attempt records why it failed (the
-controller's reason: no grasp found, IK / planning failed, empty grasp, slipped; or the judge's: object dropped
-outside the bin, wrong object) and which objects it knocked off the table.
+table, when those left all lie outside the robot's workspace (pushed beside the bin or beyond the camera's view:
+"nothing left in the workspace", not cleared, no attempt charged), after `max_failures_in_a_row` (3) failures in
+a row, or after ceil(attempts_factor x objects) attempts (1.5 x). An attempt succeeds when the object it grasped
+ends in the bin; in `click`, a scripted user (`experiments.clicker`) clicks the graspable part of a random visible
+object on the table inside the robot's workspace before each attempt, the click is the detector's guidance, and
+only that object in the bin counts; a `click` scene also ends when objects are left on the table inside the
+workspace but the user can see none of them ("nothing left to click": no attempt is charged for it). Every attempt
+records why it failed (the controller's reason: no grasp found, IK / planning failed, empty grasp, slipped; or the
+judge's: object dropped outside the bin, wrong object) and which objects it knocked off the table.
 
 Ground truth (object poses, the label image for the scripted user) serves the judge and the user only; the robot
 sees the depth image, the camera pose, its joint state and the static environment.
@@ -208,18 +209,31 @@ def classify(p_W: np.ndarray) -> str:
     return "table" if on else "off"
 
 
-def clickable_in(scenario):
-    """The scripted user's test of an object position: on the table and inside the robot's workspace (the
-    detector's box, `experiments.pipeline.station_workspace`). An object dropped or pushed beside the bin stays on
-    the table, so its scene is not cleared, but nobody asks the robot for it."""
+def reachable_in(scenario):
+    """The test of an object position for being in play: on the table and inside the robot's workspace (the
+    detector's box, `experiments.pipeline.station_workspace`). The scripted user clicks only such objects, and a
+    scene ends when none is left on the table ("nothing left in the workspace"). An object dropped or pushed beside
+    the bin, or rolled beyond the camera's view, stays on the table, so its scene is not cleared, but nobody asks the
+    robot for it."""
     from experiments.pipeline import station_workspace
 
     box = np.asarray(station_workspace(scenario)).reshape(3, 2)
 
-    def clickable(p_W: np.ndarray) -> bool:
+    def reachable(p_W: np.ndarray) -> bool:
         return classify(p_W) == "table" and bool(np.all((box[:, 0] <= p_W) & (p_W <= box[:, 1])))
 
-    return clickable
+    return reachable
+
+
+def nothing_in_workspace(states: dict[str, str], positions: dict[str, np.ndarray], reachable) -> str:
+    """The stop reason of a scene whose objects left on the table all lie outside the workspace (`reachable`, from
+    `reachable_in`), or "" when one is inside it or none is left. The robot is charged no attempt for them (its
+    detector would rightly find nothing); they leave the scene uncleared. states: name -> table / bin / off;
+    positions: name -> world position."""
+    left = [n for n, s in states.items() if s == "table"]
+    if not left or any(reachable(positions[n]) for n in left):
+        return ""
+    return f"nothing left in the workspace ({len(left)} object{'s' * (len(left) != 1)} on the table outside it)"
 
 
 def judge(report, before: dict, after: dict, positions: dict, target: str | None) -> tuple[str, str, str | None]:
@@ -301,11 +315,12 @@ def _simulate(config, job, scene_dir: Path, base: dict, records: list, emit, use
     if meshcat is not None:
         meshcat.Delete()
         meshcat.DeleteRecording()
+    reachable = reachable_in(scenario)
     clicker = None
     if job.setting == "click":
         cam = scenario.camera
         clicker = ScriptedClicker(cam.width, cam.height, object_labels=[], q_home=scenario.robot.q0, seed=job.seed,
-                                  clickable=clickable_in(scenario))
+                                  clickable=reachable)
     diagram, parts = build_pipeline(pipeline_config, meshcat=meshcat, scene=scene, guidance_system=clicker)
     station_parts = parts.station_parts
     plant = station_parts.plant
@@ -378,6 +393,8 @@ def _simulate(config, job, scene_dir: Path, base: dict, records: list, emit, use
             judged += 1
             if not any(s == "table" for s in before.values()):
                 stop = "table cleared"
+            elif out_of_reach := nothing_in_workspace(before, positions, reachable):
+                stop = out_of_reach
             elif failures_in_a_row >= config.max_failures_in_a_row:
                 stop = f"{failures_in_a_row} failures in a row"
             elif judged >= max_attempts:
@@ -397,11 +414,12 @@ def _simulate(config, job, scene_dir: Path, base: dict, records: list, emit, use
                                           scenario.camera.intrinsics(), chosen))
     if station_parts.visualizer is not None:
         files["replay"] = str(save_replay(meshcat, station_parts.visualizer, scene_dir / "replay.html"))
-    final, _ = states()
+    final, final_positions = states()
     return {"attempts": judged, "successes": sum(r["outcome"] == "success" for r in records),
             "in_bin": sum(s == "bin" for s in final.values()), "off_table": sum(s == "off" for s in final.values()),
             "left_on_table": sum(s == "table" for s in final.values()),
             "cleared": not any(s == "table" for s in final.values()), "stop": stop,
+            "left_at": {n: [round(float(x), 3) for x in final_positions[n]] for n in names if final[n] == "table"},
             "sim_time": round(t, 2), "settle_s": round(settle_s, 2), "sim_wall_s": round(sim_wall, 2),
             "spin_limited": spin_limited,
             "object_names": names, "files": {k: os.path.relpath(v, scene_dir.parent.parent) for k, v in files.items()}}

@@ -279,11 +279,34 @@ def test_the_scripted_user_clicks_only_objects_on_the_table_inside_the_workspace
 
     scenario = load_scenario("demo")
     x0, x1, y0, y1, _, _ = station_workspace(scenario)
-    clickable = trials.clickable_in(scenario)
-    assert clickable(np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.02]))
-    assert not clickable(np.array([(x0 + x1) / 2, y0 - 0.01, 0.02]))  # on the table, beside the bin
+    reachable = trials.reachable_in(scenario)
+    assert reachable(np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.02]))
+    assert not reachable(np.array([(x0 + x1) / 2, y0 - 0.01, 0.02]))  # on the table, beside the bin
     assert trials.classify(np.array([(x0 + x1) / 2, y0 - 0.01, 0.02])) == "table"
-    assert not clickable(X_WBIN.translation() + np.array([0.0, 0.0, 0.03]))  # in the bin
+    assert not reachable(np.array([x1 + 0.06, 0.0, 0.02]))  # on the table, rolled beyond the camera's view
+    assert not reachable(X_WBIN.translation() + np.array([0.0, 0.0, 0.03]))  # in the bin
+
+
+def test_a_scene_ends_when_the_objects_left_all_lie_outside_the_workspace():
+    from experiments.pipeline import station_workspace
+    from station.scenario import load_scenario
+
+    scenario = load_scenario("demo")
+    reachable = trials.reachable_in(scenario)
+    _, x1, y0, _, _, _ = station_workspace(scenario)
+    inside, beside_bin, beyond = np.array([0.5, 0.0, 0.02]), np.array([0.4, y0 - 0.05, 0.02]), \
+        np.array([x1 + 0.06, -0.15, 0.02])
+    positions = {"00:a": inside, "01:b": beside_bin, "02:c": beyond, "03:d": np.zeros(3)}
+    states = {"00:a": "table", "01:b": "table", "02:c": "table", "03:d": "bin"}
+    assert trials.nothing_in_workspace(states, positions, reachable) == ""  # 00:a is still in play
+    states["00:a"] = "bin"
+    assert trials.nothing_in_workspace(states, positions, reachable) == \
+        "nothing left in the workspace (2 objects on the table outside it)"
+    states["01:b"] = "off"
+    assert trials.nothing_in_workspace(states, positions, reachable) == \
+        "nothing left in the workspace (1 object on the table outside it)"
+    states["02:c"] = "bin"
+    assert trials.nothing_in_workspace(states, positions, reachable) == ""  # cleared: the other stop
 
 
 def test_a_worker_whose_run_is_gone_writes_no_more_records(tmp_path):
