@@ -10,6 +10,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.geometry import Meshcat
 from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
@@ -55,18 +56,41 @@ class PipelineParts:
     controller: PickAndPlaceController
 
 
-def station_workspace(scenario: Scenario, margin: float = 0.2) -> list[float]:
-    """The detector's workspace box in the world (FlexLoGConfig.workspace): the clutter region grown by `margin`, up
-    to 0.4 m above the table, from x = 0.15 on: clear of the robot's base and of the drop bin, whose walls end at x
-    = 0.14 (so the box needs no cut in y beside the bin). Static environment only. With the default scenario's clutter
-    region the box is x 0.15-0.9, |y| <= 0.43; IK reaches each point of it, on the table, upright (beyond x = 0.8
-    only near y = 0) or tilted 30 deg away from the base (beyond x = 0.25 everywhere)."""
+def station_workspace(scenario: Scenario, margin: float = 0.2, view_margin: float = 0.02) -> list[float]:
+    """The detector's workspace box in the world (FlexLoGConfig.workspace), from the static environment only: the
+    clutter region grown by `margin`, up to 0.4 m above the table, from x = 0.15 on (clear of the robot's base and
+    of the drop bin, whose walls end at x = 0.14, so the box needs no cut in y beside the bin), and cut to the
+    table the camera sees, less `view_margin` (an object whose centre lies closer to the image's edge shows less
+    than half of itself).
+
+    With the default scenario the box is x 0.15-0.866, |y| <= 0.43 (the bottom image row meets the table at x =
+    0.886). IK reaches each point of it, on the table, upright (beyond x = 0.8 only near y = 0) or tilted 30 deg
+    away from the base (beyond x = 0.25 everywhere)."""
     from station.station import BIN_INNER, X_WBIN
 
     (cx, cy), (ex, ey) = scenario.clutter.center, scenario.clutter.extent
     bin_x = X_WBIN.translation()[0] + BIN_INNER[0] / 2 + 0.02  # past the bin's +x wall
-    return [max(cx - ex / 2 - margin, bin_x), cx + ex / 2 + margin, cy - ey / 2 - margin, cy + ey / 2 + margin,
-            -0.05, 0.4]
+    box = np.array([max(cx - ex / 2 - margin, bin_x), cx + ex / 2 + margin, cy - ey / 2 - margin,
+                    cy + ey / 2 + margin])
+    seen = camera_footprint(scenario)
+    if seen is not None:  # every image corner's ray meets the table: cut the box to the footprint's bounds
+        box[0::2] = np.maximum(box[0::2], seen[0::2] + view_margin)
+        box[1::2] = np.minimum(box[1::2], seen[1::2] - view_margin)
+    return [float(v) for v in box] + [-0.05, 0.4]
+
+
+def camera_footprint(scenario: Scenario) -> np.ndarray | None:
+    """[x_min, x_max, y_min, y_max] (m) of where the rays through the image's four corners meet the table plane z =
+    0, or None when one of them points above the horizon (the view is then unbounded on that side)."""
+    cam = scenario.camera
+    X_WC = cam.mount.X_WC()
+    corners = np.array([[0, 0, 1], [cam.width - 1, 0, 1], [0, cam.height - 1, 1], [cam.width - 1, cam.height - 1, 1]])
+    rays = (X_WC.rotation().matrix() @ np.linalg.solve(cam.intrinsics(), corners.T.astype(float))).T
+    origin = X_WC.translation()
+    if origin[2] <= 0 or np.any(rays[:, 2] >= 0):
+        return None
+    hits = origin + rays * (-origin[2] / rays[:, 2])[:, None]
+    return np.array([hits[:, 0].min(), hits[:, 0].max(), hits[:, 1].min(), hits[:, 1].max()])
 
 
 def torch_threads(guidance: str, workers: int = 1) -> int:

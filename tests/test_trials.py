@@ -317,3 +317,21 @@ def test_a_worker_whose_run_is_gone_writes_no_more_records(tmp_path):
     with pytest.raises(trials.OrphanedWorker, match="is gone"):
         trials._append_while_parent(results, {"type": "attempt", "n": 2}, os.getppid() + 100000)
     assert [json.loads(line)["n"] for line in results.read_text().splitlines()] == [1]
+
+
+def test_the_workspace_is_cut_to_the_table_the_camera_sees():
+    from experiments.pipeline import camera_footprint, station_workspace
+    from station.scenario import load_scenario
+
+    scenario = load_scenario("demo")
+    seen = camera_footprint(scenario)
+    # The bottom image row meets the table at x = 0.886 (camera at 0.98 m, 0.62 m up, 52 deg down, 29 deg half
+    # field of view: 0.98 - 0.62 / tan(81 deg)); the top row beyond the robot's base.
+    assert seen[1] == pytest.approx(0.98 - 0.62 / np.tan(np.arctan2(0.62, 0.48) + np.arctan(239.5 / 430)), abs=1e-3)
+    assert seen[0] < 0 and seen[2] < -1 < 1 < seen[3]
+    x0, x1, y0, y1, z0, z1 = station_workspace(scenario)
+    assert (x0, y0, y1, z0, z1) == pytest.approx((0.15, -0.43, 0.43, -0.05, 0.4))
+    assert x1 == pytest.approx(seen[1] - 0.02)  # not the clutter region's 0.9: the camera does not see so far
+    level = load_scenario("demo", text="camera: {mount: {position: [1.5, 0.0, 0.3], target: [0.5, 0.0, 0.25]}}")
+    assert camera_footprint(level) is None  # the top corners look above the horizon
+    assert station_workspace(level)[:4] == pytest.approx([0.15, 0.9, -0.43, 0.43])
