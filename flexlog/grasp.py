@@ -243,21 +243,23 @@ def nms(grasps: GraspSet, distance: float = 0.03, angle: float = np.deg2rad(30.0
 
 
 def nms_checked(grasps: GraspSet, distance: float, angle: float, k: int, keep_fn) -> GraspSet:
-    """The first k grasps of `nms` applied to the grasps that pass `keep_fn(grasps, index) -> bool` (an expensive
-    check such as a collision test), sorted by score, computed without running `keep_fn` on every grasp.
+    """The first k grasps of `nms` applied to the grasps that pass `keep_fn(grasps, index, alive) -> bool` (an
+    expensive check such as a collision test), sorted by score, computed without running `keep_fn` on every grasp.
 
     Greedy NMS walks the grasps by descending score and keeps each one that no kept grasp suppresses (centres
     closer than `distance` and rotations, gripper symmetry included, closer than `angle`). A grasp that a kept one
     suppresses is never needed, so `keep_fn` runs only on the grasps still alive at their turn (`grasps` is the
     score-sorted set it is called with); one that fails it is dropped and suppresses nothing, exactly as if it had
-    been filtered out first."""
+    been filtered out first. `alive` ((N,) bool, read only) marks the grasps no kept one suppresses so far: a
+    `keep_fn` that checks a block of grasps at once takes its block among them (a suppressed one is never asked
+    about)."""
     grasps = grasps.sorted()
     alive = np.ones(len(grasps), dtype=bool)
     kept: list[int] = []
     for j in range(len(grasps)):
         if len(kept) >= k:
             break
-        if not alive[j] or not keep_fn(grasps, j):
+        if not alive[j] or not keep_fn(grasps, j, alive):
             continue
         kept.append(j)
         rest = np.flatnonzero(alive[j + 1:]) + j + 1

@@ -129,7 +129,8 @@ def test_lazy_collision_check_matches_filter_then_nms():
     passes = rng.random(n) > 0.4
     checked = []
 
-    def keep_fn(g, j):
+    def keep_fn(g, j, alive):
+        assert alive[j] and alive.dtype == bool and len(alive) == len(g)
         checked.append(g.region_id[j])
         return bool(passes[g.region_id[j]])
 

@@ -273,13 +273,13 @@ class AntipodalDetector:
         checked = np.zeros(len(grasps), dtype=bool)
         voxel_checker = PointChecker(voxels, self._grown_gripper())  # indexed once for every block
 
-        def collision_free(candidates: GraspSet, j: int) -> bool:
-            """The voxel check (for a block of candidates from j on, in score order), then the exact one."""
+        def collision_free(candidates: GraspSet, j: int, alive: np.ndarray) -> bool:
+            """The voxel check (for a block of the candidates still alive from j on, in score order), then the
+            exact one."""
             nonlocal check_time
             tic = time.perf_counter()
             if not checked[j]:
-                block = np.arange(j, min(j + _CHECK_BLOCK, len(candidates)))
-                block = block[~checked[block]]
+                block = j + np.flatnonzero(alive[j:] & ~checked[j:])[:_CHECK_BLOCK]
                 voxel_free[block] = self._voxel_free(voxel_checker, candidates.take(block))
                 checked[block] = True
             free = bool(voxel_free[j]) and observed.free(candidates, j, self.gripper)
