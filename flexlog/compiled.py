@@ -50,35 +50,63 @@ def enabled() -> bool:
 # k nearest neighbours on a distance matrix
 
 
-@njit(cache=True, parallel=True)
-def _smallest_k(D, k):
-    """(R, M, k) int64: the indices of the k smallest entries of each row of D (R, M, N) float32 (k <= N), in no
-    particular order (as torch.topk(sorted=False)); among equal values the lower index wins."""
-    R, M, N = D.shape
-    out = np.empty((R, M, k), dtype=np.int64)
+@njit(cache=True, boundscheck=False, inline="always")
+def _select_k(row, k, vals, idx):
+    """idx[:k] = the indices of the k smallest entries of row (N >= k) float32, ascending; vals[:k] their values.
+    Among equal values the lower index wins."""
+    filled = 0  # vals[:filled]: the smallest so far, ascending
+    for j in range(row.shape[0]):
+        v = row[j]
+        if filled < k:
+            t = filled
+            filled += 1
+        elif v < vals[k - 1]:  # strictly smaller: on a tie the earlier (lower) index stays
+            t = k - 1
+        else:
+            continue
+        while t > 0 and vals[t - 1] > v:
+            vals[t] = vals[t - 1]
+            idx[t] = idx[t - 1]
+            t -= 1
+        vals[t] = v
+        idx[t] = j
+
+
+@njit(cache=True, fastmath=True, boundscheck=False, inline="always")
+def _row_distances(x, y, z, qx, qy, qz, out):
+    for j in range(out.shape[0]):
+        dx = x[j] - qx
+        dy = y[j] - qy
+        dz = z[j] - qz
+        out[j] = dx * dx + dy * dy + dz * dz
+
+
+@njit(cache=True, parallel=True, boundscheck=False)
+def _nearest_first(x, y, z, m, n, k):
+    """(R, m, k) int64: for each of the first m points of each set, the indices (in no particular order) of its k
+    nearest among the set's first n points, itself included. x, y, z: (R, >= n) float32 coordinates."""
+    R = x.shape[0]
+    out = np.empty((R, m, k), dtype=np.int64)
     for r in prange(R):
+        d = np.empty(n, dtype=np.float32)
         vals = np.empty(k, dtype=np.float32)
         idx = np.empty(k, dtype=np.int64)
-        for i in range(M):
-            row = D[r, i]
-            filled = 0  # vals[:filled]: the smallest so far, ascending
-            for j in range(N):
-                v = row[j]
-                if filled < k:
-                    t = filled
-                    filled += 1
-                elif v < vals[k - 1]:  # strictly smaller: on a tie the earlier (lower) index stays
-                    t = k - 1
-                else:
-                    continue
-                while t > 0 and vals[t - 1] > v:
-                    vals[t] = vals[t - 1]
-                    idx[t] = idx[t - 1]
-                    t -= 1
-                vals[t] = v
-                idx[t] = j
+        xr, yr, zr = x[r, :n], y[r, :n], z[r, :n]
+        for i in range(m):
+            _row_distances(xr, yr, zr, xr[i], yr[i], zr[i], d)
+            _select_k(d, k, vals, idx)
             out[r, i, :] = idx
     return out
+
+
+def nearest_first(xyz: np.ndarray, m: int, n: int, k: int) -> np.ndarray:
+    """(R, m, k) int64: the k nearest neighbours among points 0..n-1 of each of points 0..m-1 of every set of xyz
+    (R, >= n, 3) float32, by squared distance from float32 coordinate differences; among equal distances the lower
+    index wins. The plain path's twin: torch.topk over `flexlog.model.squared_distances` (the same sets up to
+    rounding in near-ties), without its (R, m, n) matrix."""
+    x, y, z = (np.ascontiguousarray(xyz[:, :n, i], dtype=np.float32) for i in range(3))
+    with _LOCK:
+        return _nearest_first(x, y, z, int(m), int(n), int(k))
 
 
 @njit(cache=True, parallel=True)
@@ -452,7 +480,6 @@ def _serialised(kernel):
     return call
 
 
-smallest_k = _serialised(_smallest_k)
 gather_max = _serialised(_gather_max)
 gripper_counts = _serialised(_gripper_counts)
 ball_query = _serialised(_ball_query)
@@ -462,7 +489,7 @@ def warm_up() -> None:
     """Compile (or load from the cache) every kernel now, on tiny inputs, so the first detection is not slow."""
     if not AVAILABLE:
         return
-    smallest_k(np.zeros((1, 2, 4), dtype=np.float32), 2)
+    nearest_first(np.zeros((1, 4, 3), dtype=np.float32), 2, 4, 2)
     fps(np.zeros((1, 2, 3), np.float32), 2, 2, np.zeros(1, np.int64), np.full(1, 2, np.int64))
     row_keys(np.ones((2, 3), np.float32))
     cell_argmax(np.zeros((3, 3), np.float32), np.ones((3, 3), np.bool_), 2)

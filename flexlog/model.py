@@ -254,14 +254,6 @@ class _GroupStage(nn.Module):
         return y
 
 
-def _nearest(distances: torch.Tensor, k: int) -> torch.Tensor:
-    """(K, m, k) indices of the k smallest entries of each row of distances (K, m, n), in no particular order:
-    the compiled kernel on CPU (twice as fast as topk there; ties go to the lower index), topk elsewhere."""
-    if distances.device.type == "cpu" and distances.dtype == torch.float32 and compiled.enabled():
-        return torch.from_numpy(compiled.smallest_k(distances.detach().numpy(), k))
-    return distances.topk(k, dim=-1, largest=False, sorted=False).indices
-
-
 class PointMLPEncoder(nn.Module):
     """points (K, N, 3) in L (m) -> region feature (K, 16 * width): max and mean pool of the last stage."""
 
@@ -278,11 +270,20 @@ class PointMLPEncoder(nn.Module):
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         xyz = points * COORD_SCALE
         features = self.embed(xyz)
-        # One distance matrix for all stages: stage s groups centres 0..m_s-1 among points 0..m_{s-1}-1.
-        distances = squared_distances(xyz[:, :self.stage_points[0]], xyz)  # (K, m_0, N)
+        # Stage s groups centres 0..m_s-1 among points 0..m_{s-1}-1. On CPU the compiled kernel finds the
+        # neighbours from the coordinates (no (K, m_0, N) matrix); the plain path takes them from one distance
+        # matrix for all stages.
+        fused = xyz.device.type == "cpu" and xyz.dtype == torch.float32 and compiled.enabled()
+        if fused:
+            coords = xyz.detach().numpy()
+        else:
+            distances = squared_distances(xyz[:, :self.stage_points[0]], xyz)  # (K, m_0, N)
         n = xyz.shape[1]
         for m, stage in zip(self.stage_points, self.stages, strict=True):
-            neighbours = _nearest(distances[:, :m, :n], self.k)
+            if fused:
+                neighbours = torch.from_numpy(compiled.nearest_first(coords, m, n, self.k))
+            else:
+                neighbours = distances[:, :m, :n].topk(self.k, dim=-1, largest=False, sorted=False).indices
             features = stage(features, xyz[:, :n], neighbours)
             n = m
         return torch.cat([features.amax(dim=1), features.mean(dim=1)], dim=-1)

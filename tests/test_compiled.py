@@ -24,18 +24,29 @@ def plain(monkeypatch):
 
 
 @needs_numba
-def test_smallest_k_picks_the_k_smallest_of_each_row_lower_index_on_ties():
+def test_nearest_first_finds_the_k_nearest_of_each_leading_point_lower_index_on_ties():
+    from flexlog.model import squared_distances
+
     rng = np.random.default_rng(0)
-    D = rng.random((3, 7, 50)).astype(np.float32)
-    D[0, 0, :] = 1.0  # all equal: the first k indices
-    D[1, 2, [4, 9, 30]] = -1.0
-    idx = compiled.smallest_k(D, 5)
-    assert idx.shape == (3, 7, 5)
-    assert sorted(idx[0, 0].tolist()) == [0, 1, 2, 3, 4]
-    assert {4, 9, 30} <= set(idx[1, 2].tolist())
-    reference = np.sort(D, axis=-1)[..., :5]
-    np.testing.assert_array_equal(np.sort(np.take_along_axis(D, idx, axis=-1), axis=-1), reference)
-    assert all(len(set(row.tolist())) == 5 for row in idx.reshape(-1, 5))
+    xyz = rng.normal(0.0, 1.0, (4, 60, 3)).astype(np.float32)
+    xyz[0, :] = xyz[0, 0]  # all points equal: the first k indices
+    for m, n, k in ((20, 60, 8), (7, 20, 5), (3, 8, 8)):
+        idx = compiled.nearest_first(xyz, m, n, k)
+        assert idx.shape == (4, m, k) and np.all((idx >= 0) & (idx < n))
+        assert all(len(set(row.tolist())) == k for row in idx.reshape(-1, k))
+        assert sorted(idx[0, 0].tolist()) == list(range(k))
+        # The k smallest float64 distances of each row, and the plain path's sets (torch.topk over the distance
+        # matrix) wherever the k-th and (k+1)-th distances are not a near-tie.
+        d = ((xyz[:, :m, None, :].astype(np.float64) - xyz[:, None, :n, :]) ** 2).sum(-1)
+        np.testing.assert_allclose(np.sort(np.take_along_axis(d, idx, axis=-1), axis=-1),
+                                   np.sort(d, axis=-1)[..., :k], rtol=1e-5, atol=1e-6)
+        t = torch.from_numpy(xyz)
+        plain = squared_distances(t[:, :m], t[:, :n]).topk(k, dim=-1, largest=False).indices.numpy()
+        ordered = np.sort(d, axis=-1)
+        clear = ordered[..., k] - ordered[..., k - 1] > 1e-4 if k < n else np.ones((4, m), dtype=bool)
+        clear[0] = False  # the all-equal set: topk's choice among ties is not specified
+        for r, i in zip(*np.nonzero(clear), strict=True):
+            assert set(idx[r, i].tolist()) == set(plain[r, i].tolist())
 
 
 @needs_numba
