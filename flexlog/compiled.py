@@ -1,7 +1,7 @@
 """Compiled CPU kernels (numba) for the hot loops: the depth image's back-projection and workspace mask, the heatmap
-guidance's per-cell peaks, the ball query of the regions and its row ranges, the farthest point sampling of the
-regions, the k nearest neighbours and the neighbour max-pool of the Local Grasp model, and the gripper-box point
-counts of `flexlog.gripper.check_grasps`.
+guidance's per-cell peaks, the thinning of the cloud, the ball query of the regions and its row ranges, the
+farthest point sampling of the regions, the k nearest neighbours and the neighbour max-pool of the Local Grasp
+model, and the gripper-box point counts of `flexlog.gripper.check_grasps`.
 
 The optional fast backend of `flexlog.pointops` and `flexlog.gripper` (STYLE.md: every point op keeps its plain
 torch / numpy path, and these kernels give the same results). `AVAILABLE` is False when numba cannot be imported
@@ -471,6 +471,25 @@ def _ball_query(points, centres, r2, n_max, random, head, lo, hi, idx, counts):
             idx[k, t] = inside[0]
 
 
+@njit(cache=True, boundscheck=False)
+def _take_below(points, values, threshold, out):
+    """Writes the rows i of points (n, 3) with values[i] < threshold into out, in order; returns how many."""
+    kept = 0
+    for i in range(points.shape[0]):
+        if values[i] < threshold:
+            out[kept, 0] = points[i, 0]
+            out[kept, 1] = points[i, 1]
+            out[kept, 2] = points[i, 2]
+            kept += 1
+    return kept
+
+
+def take_below(points: np.ndarray, values: np.ndarray, threshold, out: np.ndarray) -> int:
+    """The rows of points (n, 3) float32 whose values (n,) float32 are below threshold, written in order into out
+    (n, 3) float32; returns their number: out[:count] == points[values < threshold]."""
+    return int(_take_below(points, values, np.float32(threshold), out))
+
+
 def _serialised(kernel):
     """The kernel behind a lock: numba's workqueue pool must not be entered from two threads at once."""
     @functools.wraps(kernel)
@@ -496,6 +515,7 @@ def warm_up() -> None:
     backproject_valid(np.ones((1, 1), np.float32), np.zeros(1, np.float32), np.zeros(1, np.float32),
                       np.ones(1, np.int64))
     in_box(np.zeros((1, 3), np.float32), np.eye(3), np.zeros(3), -np.ones(3), np.ones(3))
+    take_below(np.zeros((1, 3), np.float32), np.zeros(1, np.float32), 1.0, np.zeros((1, 3), np.float32))
     one_index = np.zeros(1, np.int64)
     ball_query(np.zeros((1, 3), np.float32), np.zeros((1, 3)), 1.0, 1, True, 13.0, one_index, one_index + 1,
                np.zeros((1, 1), np.int64), np.zeros(1, np.int64))

@@ -17,7 +17,7 @@ Region construction (`make_regions`)
 -----------------------------------
 1. Optional cloud reduction (`RegionConfig`): a voxel grid (`voxel`, metres; the lowest-index point of each
    voxel) and then a deterministic pseudo-random thinning to about `cloud_points` points (a hash of the point
-   index, `pointops.thin_mask`; the order of the points is kept). A depth image's cloud is several times denser
+   index, `pointops.thin`; the order of the points is kept). A depth image's cloud is several times denser
    than 512 points per region need, and the ball query's cost follows the number of points it finds (48 centres,
    r = 0.06 m, 848 x 480 cloud: 15 ms on its 395k points, 6 ms on 131k).
 2. Ball query of radius `radius` around each centre (`pointops.ball_query`); `counts` is the number of points of
@@ -35,7 +35,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from flexlog.pointops import ball_query, farthest_point_sample, thin_mask, voxel_downsample
+from flexlog.pointops import ball_query, farthest_point_sample, thin, voxel_downsample
 
 
 @dataclass
@@ -159,7 +159,7 @@ def make_regions(points_C: np.ndarray, centres, config: RegionConfig | None = No
     if cfg.voxel is not None and len(points):
         points = points[voxel_downsample(points, cfg.voxel)]
     if cfg.cloud_points is not None and len(points) > cfg.cloud_points:
-        points = points[thin_mask(len(points), cfg.cloud_points)]
+        points = thin(points, cfg.cloud_points)
     idx, counts = ball_query(torch.from_numpy(np.ascontiguousarray(points)), torch.from_numpy(centres_C),
                              cfg.radius, cfg.max_candidates, overflow="random")
     idx, counts = idx.numpy(), counts.numpy()

@@ -11,6 +11,7 @@ from flexlog.pointops import (
     farthest_point_sample,
     hash_uniform,
     knn,
+    thin,
     thin_mask,
     voxel_downsample,
 )
@@ -201,5 +202,8 @@ def test_hash_thinning_is_deterministic_and_has_the_requested_rate():
     assert abs(mask.sum() - 25000) < 600
     np.testing.assert_array_equal(mask, thin_mask(100000, 25000))
     assert thin_mask(10, 20).all()
+    points = np.random.default_rng(3).normal(size=(100000, 3)).astype(np.float32)
+    np.testing.assert_array_equal(thin(points, 25000), points[mask])  # the compiled pass where numba is on
+    assert thin(points, 200000) is points
     u = hash_uniform(np.arange(10000))
     assert 0 <= u.min() and u.max() < 1 and abs(u.mean() - 0.5) < 0.02
