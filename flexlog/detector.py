@@ -268,7 +268,7 @@ class FlexLoG:
             if not checked[j]:
                 start = time.perf_counter()
                 # The next check_block grasps still alive from j on (the suppressed ones are never needed: on 8
-                # novel scenes 2.6x fewer checks than the next check_block in score order).
+                # novel scenes about 340 of 630 candidates checked, against 600 for the next ones in score order).
                 block = j + np.flatnonzero(alive[j:] & ~checked[j:])[:cfg.check_block]
                 check = checker.check(sorted_grasps.take(block), min_between=cfg.min_between)
                 free[block] = ~check.collides & ~check.empty
