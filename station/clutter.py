@@ -6,10 +6,11 @@ deterministic for the scenario's seed:
 - `cluttered`: the objects start inside a box of `clutter.box_size` held just above the table centre, stacked
   in layers with random orientations (the shaken box), and fall onto the table as the box is lifted away. Objects
   that roll more than `KEEP_MARGIN` beyond the clutter region (or off the table) are poured again on top of the
-  pile (up to `MAX_POURS` pours in all).
+  pile (up to `MAX_POURS` pours in all); any still out there once everything is at rest are put back by hand
+  (`_put_back`), as the person setting up a real trial would.
 - `arranged`: each object takes its most natural resting pose (`ObjectModel.rest_rotations[0]`: bottles and mugs
   upright, boxes flat) with a random yaw, placed inside the region by rejection sampling so that the outlines seen
-  from above stay `ARRANGE_GAP` apart.
+  from above stay `ARRANGE_GAP` apart; one that rolls out all the same is put back by hand too.
 """
 
 import time
@@ -29,7 +30,8 @@ from station.scenario import Scenario, ScenarioError
 from station.scene import Scene, choose_objects
 
 MAX_POURS = 4
-# Objects may roll out of the pour region; those farther than this beyond it are poured again.
+PUT_BACK_ROUNDS = 2  # objects still outside after the pours are put back by hand at most this often
+# Objects may roll out of the pour region; those farther than this beyond it are poured again (or put back).
 KEEP_MARGIN = 0.12
 ARRANGE_GAP = 0.01  # m between footprints of arranged objects
 SETTLED_SPEED = 0.02  # m/s: an object moving slower than this counts as at rest
@@ -122,6 +124,25 @@ def _separated(a: np.ndarray, b: np.ndarray, gap: float) -> bool:
     return False
 
 
+def _free_rest_pose(model: ObjectModel, outlines: list[np.ndarray], lo: np.ndarray, hi: np.ndarray,
+                    rng: np.random.Generator, tries: int = 300) -> RigidTransform | None:
+    """A pose of `model` in its most natural rest pose with a random yaw, its outline seen from above inside [lo,
+    hi] (xy) and `ARRANGE_GAP` from every outline in `outlines` (to which its own is added), or None when `tries`
+    random spots all fail."""
+    for _ in range(tries):
+        R = RotationMatrix.MakeZRotation(rng.uniform(-np.pi, np.pi)) @ RotationMatrix(model.rest_rotations[0])
+        outline = _footprint(model, R.matrix())
+        span_lo, span_hi = lo - outline.min(0), hi - outline.max(0)
+        if np.any(span_lo > span_hi):
+            continue
+        xy = rng.uniform(span_lo, span_hi)
+        moved = outline + xy
+        if all(_separated(moved, other, ARRANGE_GAP) for other in outlines):
+            outlines.append(moved)
+            return RigidTransform(R, [xy[0], xy[1], model.rest_height(R.matrix()) + 0.002])
+    return None
+
+
 def _arranged_poses(models: list[ObjectModel], scenario: Scenario, rng: np.random.Generator,
                     attempts: int = 20) -> list[RigidTransform]:
     """Rest poses with random yaw at random spots, outlines `ARRANGE_GAP` apart; retried in a new random order
@@ -129,27 +150,15 @@ def _arranged_poses(models: list[ObjectModel], scenario: Scenario, rng: np.rando
     c = scenario.clutter
     lo, hi = np.asarray(c.center) - np.asarray(c.extent) / 2.0, np.asarray(c.center) + np.asarray(c.extent) / 2.0
     for _ in range(attempts):
-        placed: dict[int, tuple[np.ndarray, RotationMatrix]] = {}
+        placed: dict[int, RigidTransform] = {}
         outlines: list[np.ndarray] = []
         for i in rng.permutation(len(models)):
-            model = models[i]
-            for _ in range(300):
-                R = RotationMatrix.MakeZRotation(rng.uniform(-np.pi, np.pi)) @ RotationMatrix(model.rest_rotations[0])
-                outline = _footprint(model, R.matrix())
-                span_lo, span_hi = lo - outline.min(0), hi - outline.max(0)
-                if np.any(span_lo > span_hi):
-                    continue
-                xy = rng.uniform(span_lo, span_hi)
-                moved = outline + xy
-                if all(_separated(moved, other, ARRANGE_GAP) for other in outlines):
-                    outlines.append(moved)
-                    placed[i] = (xy, R)
-                    break
-            else:
+            X = _free_rest_pose(models[i], outlines, lo, hi, rng)
+            if X is None:
                 break
+            placed[i] = X
         if len(placed) == len(models):
-            return [RigidTransform(R, [xy[0], xy[1], models[i].rest_height(R.matrix()) + 0.002])
-                    for i, (xy, R) in sorted(placed.items())]
+            return [placed[i] for i in range(len(models))]
     raise ClutterError(f"cannot arrange {len(models)} objects without overlap in a {c.extent[0]:.2f} x "
                        f"{c.extent[1]:.2f} m region; use fewer objects or a larger clutter.extent")
 
@@ -207,11 +216,42 @@ class _Settler:
                 self._plant.SetFreeBodySpatialVelocity(self._plant_context, self._bodies[i], _zero_velocity())
             self._simulator.AdvanceTo(self._context.get_time() + duration)
             pours += 1
-        # Let anything still rolling come to rest, up to one more settle time.
+        self._come_to_rest(duration)
+        for _ in range(PUT_BACK_ROUNDS):
+            if not self._put_back(rng):
+                break
+            self._simulator.AdvanceTo(self._context.get_time() + duration)
+            self._come_to_rest(duration)
+        return self._poses(), pours, self._context.get_time()
+
+    def _come_to_rest(self, duration: float) -> None:
+        """Lets anything still rolling come to rest, for up to `duration` more."""
         deadline = self._context.get_time() + duration
         while self.max_speed() > SETTLED_SPEED and self._context.get_time() < deadline:
             self._simulator.AdvanceTo(self._context.get_time() + 0.1)
-        return self._poses(), pours, self._context.get_time()
+
+    def _put_back(self, rng: np.random.Generator) -> bool:
+        """Puts the objects lying more than `KEEP_MARGIN` beyond the clutter region back by hand, each in its
+        most natural rest pose at a free spot of the region (clear of the others' outlines seen from above; on top
+        of the pile when there is none). Returns whether any was out there. In 18 trial scenes of 7-9 `novel`
+        objects (seed 0) 2 had one left after the pours: a dumbbell rolled to x = 0.91, beyond the camera's view,
+        and a pill to 0.84."""
+        poses = self._poses()
+        outside = self._outside(poses)
+        if not outside:
+            return False
+        c = self._scenario.clutter
+        lo, hi = np.asarray(c.center) - np.asarray(c.extent) / 2.0, np.asarray(c.center) + np.asarray(c.extent) / 2.0
+        outlines = [_footprint(m, X.rotation().matrix()) + X.translation()[:2]
+                    for i, (m, X) in enumerate(zip(self._models, poses, strict=True)) if i not in outside]
+        top = max(X.translation()[2] for X in poses) + 0.02
+        for i in outside:
+            X = _free_rest_pose(self._models[i], outlines, lo, hi, rng)
+            if X is None:
+                X = _box_poses([self._models[i]], self._scenario, rng, base_z=top)[0]
+            self._plant.SetFreeBodyPose(self._plant_context, self._bodies[i], X)
+            self._plant.SetFreeBodySpatialVelocity(self._plant_context, self._bodies[i], _zero_velocity())
+        return True
 
 
 def _zero_velocity():

@@ -225,6 +225,22 @@ def test_cluttered_objects_end_on_the_table(settled_pair):
 
 
 @pytest.mark.slow
+def test_an_object_that_rolls_away_after_the_pours_is_put_back():
+    """A trial scene (novel, 7 objects) whose dumbbell rolled to x = 0.91 after the last pour, beyond the camera's
+    view: it is put back on the region by hand, in its rest pose, and the other objects stay where they were."""
+    scenario = load_scenario("demo", text="objects: {split: novel, count: 7}\nseed: 88152401")
+    scene = generate_scene(scenario)
+    names = [o.name for o in scene.objects]
+    assert names[4] == "novel/dumbbell_03"
+    c, half = np.asarray(scenario.clutter.center), np.asarray(scenario.clutter.extent) / 2
+    xy = np.array([o.translation[:2] for o in scene.objects])
+    assert np.all(np.abs(xy - c) <= half + KEEP_MARGIN), xy
+    assert np.all(np.abs(xy[4] - c) <= half)  # inside the region itself, not just within the margin
+    assert xy[0] == pytest.approx([0.434, 0.021], abs=0.005)  # the torus under the pile did not move
+    _check_on_table(scenario, scene)
+
+
+@pytest.mark.slow
 def test_arranged_objects_stand_apart_in_rest_poses():
     scenario = load_scenario("arranged_seen", text="objects: {count: 6}")
     scene = generate_scene(scenario)
