@@ -50,7 +50,7 @@ from pydrake.geometry import Box
 from pydrake.math import RigidTransform
 from pydrake.multibody.plant import CoulombFriction, MultibodyPlant
 from pydrake.multibody.tree import ModelInstanceIndex
-from pydrake.planning import CollisionCheckerParams, RobotDiagramBuilder, SceneGraphCollisionChecker
+from pydrake.planning import CollisionCheckerParams, RobotCollisionType, RobotDiagramBuilder, SceneGraphCollisionChecker
 
 from flexlog.geometry import Intrinsics, depth_to_points, transform_points
 from station import gripper_model, ur5e
@@ -426,6 +426,30 @@ class PlanningScene:
         """True when the straight joint-space segment q1 -> q2 is collision free, checked every
         `config.edge_step` rad (endpoints included; `CheckEdgeCollisionFree`)."""
         return bool(self.checker.CheckEdgeCollisionFree(_check_q(q1, "q1"), _check_q(q2, "q2")))
+
+    def arm_clear(self, q) -> bool:
+        """True when every link of the arm (the UR5e's bodies, not the gripper's) is farther than its padding from
+        the environment (table, bin, obstacle voxels, an attached object) at q. The gripper is left out: at a low
+        grasp its fingertips reach to the table top by design, which the pick's own sweep checks judge."""
+        q = _check_q(q)
+        clearance = self.checker.CalcRobotClearance(q, self.config.padding + 0.01)
+        arm = {int(b) for b in self.plant.GetBodyIndices(self.arm)}
+        for body, kind, distance in zip(clearance.robot_indices(), clearance.collision_types(),
+                                        clearance.distances(), strict=True):
+            if int(body) in arm and kind != RobotCollisionType.kSelfCollision and distance <= 0.0:
+                return False
+        return True
+
+    def arm_path_clear(self, waypoints, step: float | None = None) -> bool:
+        """`arm_clear` along the straight joint-space segments through `waypoints` (each (6,)), checked every
+        `step` rad (default `config.edge_step`), endpoints included."""
+        step = self.config.edge_step if step is None else float(step)
+        waypoints = [_check_q(q, "waypoint") for q in waypoints]
+        for a, b in zip(waypoints[:-1], waypoints[1:], strict=True):
+            n = max(1, int(np.ceil(np.linalg.norm(b - a) / step)))
+            if not all(self.arm_clear(a + s * (b - a)) for s in np.linspace(0.0, 1.0, n + 1)):
+                return False
+        return True
 
     def collision_info(self, q, max_pairs: int = 6) -> str:
         """The colliding pairs at q as text ("" when q is valid), for failure reasons, e.g.

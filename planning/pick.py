@@ -118,18 +118,22 @@ def _offset_along(X: np.ndarray, d_world: np.ndarray) -> np.ndarray:
     return out
 
 
-def first_valid_configuration(X_WG: np.ndarray, depth: float, q_ref: np.ndarray, is_valid,
-                              ) -> tuple[np.ndarray, np.ndarray] | None:
-    """The arm configuration closest to q_ref, among all IK solutions of the grasp pose and of its jaw-swapped
-    twin, that `is_valid` accepts; with the flip (identity or the twin's 4x4) it used. None when there is none."""
+def valid_configurations(X_WG: np.ndarray, depth: float, q_ref: np.ndarray, is_valid):
+    """The arm configurations, closest to q_ref first, among all IK solutions of the grasp pose and of its
+    jaw-swapped twin, that `is_valid` accepts; each with the flip (identity or the twin's 4x4) it used."""
     candidates = []
     for flip in (np.eye(4), X_G_FLIP):
         ik = solve_grasp(X_WG @ flip, depth, q_ref, try_flipped=False)
         candidates += [(float(np.linalg.norm(q - q_ref)), k, q, flip) for k, q in enumerate(ik.solutions)]
     for _, _, q, flip in sorted(candidates, key=lambda c: (c[0], c[1])):
         if is_valid(q):
-            return q, flip
-    return None
+            yield q, flip
+
+
+def first_valid_configuration(X_WG: np.ndarray, depth: float, q_ref: np.ndarray, is_valid,
+                              ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The first of `valid_configurations`, or None when there is none."""
+    return next(valid_configurations(X_WG, depth, q_ref, is_valid), None)
 
 
 def _sweep_collides(grasps_W: GraspSet, i: int, points: PointChecker, direction: np.ndarray, distance: float,
@@ -186,24 +190,32 @@ def select_and_plan(grasps_W: GraspSet, q_now: np.ndarray, scene: PlanningScene,
         approach = X_WG[:3, 0]
         X_pre = _offset_along(X_WG, -config.pregrasp_distance * approach)
         X_lift = _offset_along(X_WG, np.array([0.0, 0.0, config.lift_height]))
-        pre = first_valid_configuration(X_pre, depth, q_now, scene.is_valid)
-        if pre is None:
-            fail("pre-grasp unreachable or in collision")
-            continue
-        q_pre, flip = pre
-        ik_grasp = solve_grasp(X_WG @ flip, depth, q_pre, try_flipped=False)
-        ik_lift = solve_grasp(X_lift @ flip, depth, q_pre, try_flipped=False) if ik_grasp.ok else ik_grasp
-        if not (ik_grasp.ok and ik_lift.ok):
-            fail("grasp or lift unreachable")
-            continue
-        if np.max(np.abs(ik_grasp.q - q_pre)) > 1.0 or np.max(np.abs(ik_lift.q - ik_grasp.q)) > 1.0:
-            fail("grasp or lift needs another arm configuration")
-            continue
         if _sweep_collides(grasps_W, i, above_table, -approach, config.pregrasp_distance,
                            config.sweep_min_points) or _sweep_collides(
                 grasps_W, i, above_table, np.array([0.0, 0.0, 1.0]), config.lift_height, config.sweep_min_points):
             fail("approach or lift sweeps the gripper through observed points")
             continue
+        # Each valid pre-grasp configuration in turn (closest first) with its grasp and lift: the arm moves
+        # between them in straight joint-space segments, so its links are checked along those too (in earlier
+        # trial runs a far branch of the IK put the pre-grasp 8 cm above the grasp with the elbow beside the
+        # table, and the approach then laid the forearm on it: the jaws closed on nothing).
+        chain, why = None, "pre-grasp unreachable or in collision"
+        for q_pre, flip in valid_configurations(X_pre, depth, q_now, scene.is_valid):
+            ik_grasp = solve_grasp(X_WG @ flip, depth, q_pre, try_flipped=False)
+            ik_lift = solve_grasp(X_lift @ flip, depth, q_pre, try_flipped=False) if ik_grasp.ok else ik_grasp
+            if not (ik_grasp.ok and ik_lift.ok):
+                why = "grasp or lift unreachable"
+            elif np.max(np.abs(ik_grasp.q - q_pre)) > 1.0 or np.max(np.abs(ik_lift.q - ik_grasp.q)) > 1.0:
+                why = "grasp or lift needs another arm configuration"
+            elif not scene.arm_path_clear([q_pre, ik_grasp.q, ik_lift.q]):
+                why = "the arm would touch the table, the bin or an observed point on the approach or lift"
+            else:
+                chain = (q_pre, flip, ik_grasp, ik_lift)
+                break
+        if chain is None:
+            fail(why)
+            continue
+        q_pre, flip, ik_grasp, ik_lift = chain
         result = plan(q_now, [q_pre], scene.is_valid, scene.edge_valid, ur5e.Q_LOWER, ur5e.Q_UPPER,
                       config.planner)
         if not result.ok:

@@ -135,6 +135,36 @@ def test_upright_grasps_that_open_less_than_the_stroke_are_tried_first():
     assert again.plan is not None and again.plan.grasp_index == 3
 
 
+def test_the_arm_is_checked_along_the_approach_and_lift_and_another_ik_branch_taken():
+    """A grasp FlexLoG chose in a trial (a blob at x = 0.6, approach 15 deg off straight down): the closest valid
+    pre-grasp configuration is a far IK branch (shoulder lift about -3.3 rad, the elbow beside the table) whose
+    approach lays the forearm and upper arm on the table, and the jaws closed on nothing. The pick now takes the
+    next branch, whose links stay clear all the way."""
+    from flexlog.grasp import GraspSet
+    from planning.collision import PlanningScene
+    from planning.ik import solve_grasp
+    from planning.pick import _offset_along, first_valid_configuration, select_and_plan
+
+    row = [0.231105, 0.056391, 0.02, 0.01, -0.201164, -0.934464, -0.293786, 0.155292, -0.326547, 0.932337, -0.96717,
+           0.14193, 0.210804, 0.598789, 0.029832, 0.029704, -1.0]
+    grasps = GraspSet.from_rows(np.array([row]), frame="W")
+    scenario = load_scenario("empty")
+    scene = PlanningScene.build(scenario, np.zeros((0, 3)), 0.02)
+    q_home = np.asarray(scenario.robot.q0)
+    config = PickConfig()
+    X_WG, depth = grasps.X[0], float(grasps.depth[0])
+    q_pre, flip = first_valid_configuration(_offset_along(X_WG, -config.pregrasp_distance * X_WG[:3, 0]), depth,
+                                            q_home, scene.is_valid)
+    q_grasp = solve_grasp(X_WG @ flip, depth, q_pre, try_flipped=False).q
+    assert q_pre[1] < -3.0  # the far branch comes first ...
+    assert scene.arm_clear(q_pre) and not scene.arm_clear(q_grasp)  # ... and its grasp puts the arm on the table
+    assert not scene.arm_path_clear([q_pre, q_grasp])
+    result = select_and_plan(grasps, q_home, scene, np.zeros((0, 3)), config)
+    assert result.plan is not None, result.reason
+    assert result.plan.q_pre[1] > -2.5  # the upper arm above the table
+    assert scene.arm_path_clear([result.plan.q_pre, result.plan.q_grasp, result.plan.q_lift])
+
+
 def test_bad_pick_config_names_the_field():
     with pytest.raises(ValueError, match="prefer_tilt_deg"):
         PickConfig(prefer_tilt_deg=200.0)
