@@ -51,7 +51,8 @@ weights: setup
 
 # The model ablation (README "Model ablation"): four LoG encoders trained alike on a 200-scene set (2 epochs each),
 # then scored with the shipped heatmap network on held-out scenes. The steps measured here add up to about an hour
-# on 2 cores (the target itself was not run end to end); every step resumes.
+# on 2 cores (its data and four trainings ran through in one go on 2026-12-17; a machine restart cut its benchmark step
+# off); every step resumes.
 ABL_DATA ?= data/seen200
 ABL_OUT ?= runs/abl
 ABL_MODEL_default := {}
