@@ -344,6 +344,7 @@ class PlanningScene:
         self.num_attached_boxes = num_attached_boxes
         self.gripper_width = gripper_width
         self.build_time = build_time  # seconds spent in build()
+        self._arm_bodies = frozenset(int(b) for b in self.plant.GetBodyIndices(arm))  # for arm_clear
 
     @classmethod
     def build(cls, scenario: Scenario, obstacles_W: np.ndarray, voxel: float,
@@ -433,10 +434,9 @@ class PlanningScene:
         grasp its fingertips reach to the table top by design, which the pick's own sweep checks judge."""
         q = _check_q(q)
         clearance = self.checker.CalcRobotClearance(q, self.config.padding + 0.01)
-        arm = {int(b) for b in self.plant.GetBodyIndices(self.arm)}
         for body, kind, distance in zip(clearance.robot_indices(), clearance.collision_types(),
                                         clearance.distances(), strict=True):
-            if int(body) in arm and kind != RobotCollisionType.kSelfCollision and distance <= 0.0:
+            if int(body) in self._arm_bodies and kind != RobotCollisionType.kSelfCollision and distance <= 0.0:
                 return False
         return True
 

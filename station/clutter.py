@@ -124,6 +124,12 @@ def _separated(a: np.ndarray, b: np.ndarray, gap: float) -> bool:
     return False
 
 
+def _region_bounds(clutter) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi): the xy corners of the clutter region."""
+    half = np.asarray(clutter.extent) / 2.0
+    return np.asarray(clutter.center) - half, np.asarray(clutter.center) + half
+
+
 def _free_rest_pose(model: ObjectModel, outlines: list[np.ndarray], lo: np.ndarray, hi: np.ndarray,
                     rng: np.random.Generator, tries: int = 300) -> RigidTransform | None:
     """A pose of `model` in its most natural rest pose with a random yaw, its outline seen from above inside [lo,
@@ -148,7 +154,7 @@ def _arranged_poses(models: list[ObjectModel], scenario: Scenario, rng: np.rando
     """Rest poses with random yaw at random spots, outlines `ARRANGE_GAP` apart; retried in a new random order
     `attempts` times before giving up."""
     c = scenario.clutter
-    lo, hi = np.asarray(c.center) - np.asarray(c.extent) / 2.0, np.asarray(c.center) + np.asarray(c.extent) / 2.0
+    lo, hi = _region_bounds(c)
     for _ in range(attempts):
         placed: dict[int, RigidTransform] = {}
         outlines: list[np.ndarray] = []
@@ -240,8 +246,7 @@ class _Settler:
         outside = self._outside(poses)
         if not outside:
             return False
-        c = self._scenario.clutter
-        lo, hi = np.asarray(c.center) - np.asarray(c.extent) / 2.0, np.asarray(c.center) + np.asarray(c.extent) / 2.0
+        lo, hi = _region_bounds(self._scenario.clutter)
         outlines = [_footprint(m, X.rotation().matrix()) + X.translation()[:2]
                     for i, (m, X) in enumerate(zip(self._models, poses, strict=True)) if i not in outside]
         top = max(X.translation()[2] for X in poses) + 0.02
