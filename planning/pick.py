@@ -3,9 +3,9 @@
 `select_and_plan(...)` walks the ranked grasps and keeps the first one whose pre-grasp, grasp and lift poses have
 IK solutions, are collision-free in the planning scene built from what the camera sees, and can be reached with an
 OMPL plan. `PickAndPlaceController` runs perceive -> select/plan -> approach -> close -> lift -> carry to the bin ->
-open -> home, driving the station's `ur5e.position` and `gripper.position` from its measured state, and reports
-each attempt on an output port. The controller judges a grasp by the gripper alone (jaws stopped on something, not
-closed on air); whether the object reached the bin is for the scorer, which may read the simulator.
+open -> let go -> retreat up -> home, driving the station's `ur5e.position` and `gripper.position` from its measured
+state, and reports each attempt on an output port. The controller judges a grasp by the gripper alone (jaws stopped
+on something, not closed on air); whether the object reached the bin is for the scorer, which may read the simulator.
 """
 
 import copy
@@ -30,7 +30,7 @@ from planning.timing import TimingConfig, hold, retime
 from station import gripper_model, ur5e
 from station.kinematics import R_WT_DOWN
 from station.scenario import UR5E_HOME, Scenario
-from station.station import X_WBIN
+from station.station import BIN_INNER, X_WBIN
 
 
 @dataclass
@@ -57,13 +57,27 @@ class PickConfig:
     # A sweep pose collides when its gripper boxes hold at least this many observed points: one or two are a
     # graze of an edge or depth noise (flying pixels), which the detector's check at every 2nd pixel also lets by.
     sweep_min_points: int = 3
-    drop_height: float = 0.30  # m above the bin floor for the tool
+    # The drop: the tool (fingertips) goes above the bin centre, pointing down, low enough that the held object's
+    # lowest possible point (its observed points and their shadow down to the table at the grasp) is
+    # `drop_clearance` above the bin's rim, but never higher than `drop_height` above the table. In earlier trial
+    # runs a fixed 0.30 m let objects bounce over the rim.
+    drop_height: float = 0.30
+    drop_clearance: float = 0.03
+    # Carrying a held object: a fraction of the joint velocity and acceleration limits below `timing`'s, so that
+    # the stop above the bin does not throw a loosely held object (or one riding on it) over the far wall.
+    carry_speed_factor: float = 0.35
     close_width: float = 0.0  # commanded opening when closing
     grip_force: float = 40.0  # N per jaw
     open_width: float = 0.085
     empty_width: float = 0.004  # an opening below this after closing means the jaws met: nothing held
     close_time: float = 0.9  # s allowed for the jaws to close and squeeze
-    open_time: float = 0.6
+    # Letting go: the controller waits until the jaws read open (within 5 mm of `open_width`, or `open_time` at
+    # most), then `release_dwell` more for the object to fall clear, then moves the tool straight up by
+    # `retreat_height` before going home. Going home at once dragged objects still leaning on a finger out of
+    # the bin.
+    open_time: float = 1.5
+    release_dwell: float = 0.3
+    retreat_height: float = 0.08
     settle_time: float = 0.3  # s to wait before perceiving
     approach_speed: float = 0.15  # speed factor of the straight approach / lift
     max_attempts: int = 10
@@ -89,6 +103,18 @@ class PickConfig:
               "widths must satisfy 0 <= close_width < empty_width < open_width <= the stroke")
         check(self.pregrasp_distance >= 0.0 and self.lift_height >= 0.0,
               "pregrasp_distance and lift_height must be >= 0")
+        check(self.drop_clearance >= 0.0 and self.drop_height >= BIN_INNER[2] + self.drop_clearance,
+              f"drop_clearance must be >= 0 and drop_height >= the bin's wall height ({BIN_INNER[2]} m) plus it")
+        check(0.0 < self.carry_speed_factor <= 1.0, f"carry_speed_factor must be in (0, 1], got "
+              f"{self.carry_speed_factor}")
+        check(self.open_time > 0.0 and self.release_dwell >= 0.0 and self.retreat_height >= 0.0,
+              "open_time must be > 0, release_dwell and retreat_height >= 0")
+
+    def drop_height_for(self, below: float) -> float:
+        """The tool's height above the table at the drop for an object reaching `below` m under the tool (see
+        `held_object_points`): its lowest point `drop_clearance` above the bin's rim, at most `drop_height`."""
+        low = BIN_INNER[2] + self.drop_clearance
+        return float(np.clip(low + below, low, self.drop_height))
 
 
 @dataclass
@@ -101,6 +127,7 @@ class PickPlan:
     q_lift: np.ndarray
     path_to_pre: np.ndarray
     flipped: bool
+    depth: float  # the grasp's depth (m): the fingertips are this far beyond the grasp point along the approach
 
 
 @dataclass
@@ -222,11 +249,29 @@ def select_and_plan(grasps_W: GraspSet, q_now: np.ndarray, scene: PlanningScene,
             fail(f"planning: {result.reason}")
             continue
         return SelectionResult(PickPlan(i, X_WG, float(grasps_W.width[i]), q_pre, ik_grasp.q, ik_lift.q,
-                                        result.path, bool(flip[1, 1] < 0)), "", time.perf_counter() - start, tried,
+                                        result.path, bool(flip[1, 1] < 0), depth), "", time.perf_counter() - start,
+                               tried,
                                failures)
     reason = "no grasp found" if len(grasps_W) == 0 else (
         "no feasible grasp: " + ", ".join(f"{k} x{v}" for k, v in sorted(failures.items())))
     return SelectionResult(None, reason, time.perf_counter() - start, n, failures)
+
+
+def held_object_points(points_W: np.ndarray, X_WG: np.ndarray, width: float, depth: float,
+                       ) -> tuple[np.ndarray | None, float]:
+    """The observed points (n, 3, world) of the object held by a grasp X_WG of opening `width` and `depth`, in the
+    tool frame T at the grasp (None when there are none), and how far below the tool the object can reach once the
+    tool points straight down (m, >= 0): the lowest of those points and of their shadows on the table (the object
+    rested on the table, so none of it is below the table, and its unseen underside lies in the shadow of its seen
+    top)."""
+    X_WT = X_WG @ np.linalg.inv(gripper_model.X_TG(depth))
+    near = np.linalg.norm(points_W - X_WG[:3, 3], axis=1) < width / 2 + 0.02
+    pts = points_W[near & (points_W[:, 2] > 0.005)]
+    if len(pts) == 0:
+        return None, max(0.0, float(X_WT[2, 3]))
+    in_T = (np.vstack([pts, pts * [1.0, 1.0, 0.0]]) - X_WT[:3, 3]) @ X_WT[:3, :3]
+    z_down = in_T @ R_WT_DOWN.matrix()[2]  # the points' world height above the tool once it points down
+    return in_T[:len(pts)], max(0.0, -float(z_down.min()))
 
 
 @dataclass
@@ -401,12 +446,14 @@ class PickAndPlaceController(LeafSystem):
                     finish("failed", "grasp slipped while lifting")
                     go_home_then("return")
                 else:
-                    q_bin = self._bin_configuration(q_cmd())
-                    attached = self._attached_points(mode)
+                    attached, below = held_object_points(
+                        mode.points, mode.plan.X_WG, mode.plan.width, mode.plan.depth)
+                    q_bin = self._bin_configuration(q_cmd(), below)
                     # The object now travels with the gripper: its old voxels are not obstacles any more.
                     without_target = obstacle_boxes(mode.points, cfg.collision, ignore_near=[
                         (mode.plan.X_WG[:3, 3], mode.plan.width / 2 + 0.03)])
-                    traj = None if q_bin is None else self._plan_joint_move(q_cmd(), q_bin, without_target, attached)
+                    traj = None if q_bin is None else self._plan_joint_move(
+                        q_cmd(), q_bin, without_target, attached, speed_factor=cfg.carry_speed_factor)
                     if traj is None:
                         mode.width_cmd = cfg.open_width
                         finish("failed", "carry to the bin: no collision-free plan")
@@ -418,7 +465,14 @@ class PickAndPlaceController(LeafSystem):
                 mode.width_cmd = cfg.open_width
                 start("release")
         elif phase == "release":
-            if elapsed >= cfg.open_time:
+            if width >= cfg.open_width - 0.005 or elapsed >= cfg.open_time:
+                start("let_go")
+        elif phase == "let_go":
+            if elapsed >= cfg.release_dwell:
+                q_up = self._raised(q_cmd(), cfg.retreat_height)
+                start("retreat", None if q_up is None else self._straight(q_cmd(), q_up))
+        elif phase == "retreat":
+            if trajectory_done():
                 finish("released")
                 go_home_then("return")
         elif phase == "return":
@@ -451,24 +505,24 @@ class PickAndPlaceController(LeafSystem):
         if selection.plan is not None:
             mode.current.grasp = [float(v) for v in grasps.take([selection.plan.grasp_index]).to_rows()[0]]
 
-    def _attached_points(self, mode: _Mode):
-        """The observed points of the grasped object, in the tool frame T at the grasp."""
-        p = mode.plan
-        near = np.linalg.norm(mode.points - p.X_WG[:3, 3], axis=1) < p.width / 2 + 0.02
-        pts = mode.points[near & (mode.points[:, 2] > 0.005)]
-        if len(pts) == 0:
-            return None
-        X_WT = p.X_WG @ np.linalg.inv(gripper_model.X_TG(0.02))
-        return (pts - X_WT[:3, 3]) @ X_WT[:3, :3]
-
-    def _bin_configuration(self, q_ref: np.ndarray):
+    def _bin_configuration(self, q_ref: np.ndarray, below: float):
         X_WT = np.eye(4)
         X_WT[:3, :3] = R_WT_DOWN.matrix()
-        X_WT[:3, 3] = X_WBIN.translation() + np.array([0.0, 0.0, self._config.drop_height])
+        X_WT[:3, 3] = X_WBIN.translation() + np.array([0.0, 0.0, self._config.drop_height_for(below)])
         result = solve_tool_pose(X_WT, q_ref)
         return result.q if result.ok else None
 
-    def _plan_joint_move(self, q_from, q_to, obstacles, attached):
+    def _raised(self, q: np.ndarray, height: float):
+        """The configuration with the tool `height` m straight above where it is at q (same orientation), or None
+        when there is none (or height is 0)."""
+        if height <= 0.0:
+            return None
+        X_WT = ur5e.fk_dh(q) @ gripper_model.X_FT()  # the station's robot base is the world frame
+        X_WT[2, 3] += height
+        result = solve_tool_pose(X_WT, q)
+        return result.q if result.ok and np.max(np.abs(result.q - q)) < 1.0 else None
+
+    def _plan_joint_move(self, q_from, q_to, obstacles, attached, speed_factor: float | None = None):
         cfg = self._config
         scene = PlanningScene.build(self._scenario, obstacles if obstacles is not None else np.zeros((0, 3)),
                                     cfg.collision.voxel, attached=(attached, 0.01) if attached is not None else None,
@@ -476,7 +530,9 @@ class PickAndPlaceController(LeafSystem):
         result = plan(q_from, [q_to], scene.is_valid, scene.edge_valid, ur5e.Q_LOWER, ur5e.Q_UPPER, cfg.planner)
         if not result.ok:
             return None
-        timed = retime(result.path, cfg.timing)
+        timing = cfg.timing if speed_factor is None else dataclasses.replace(
+            cfg.timing, speed_factor=min(speed_factor, cfg.timing.speed_factor))
+        timed = retime(result.path, timing)
         return timed.trajectory if timed.ok else None
 
     def _straight(self, q_from, q_to):

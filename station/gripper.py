@@ -5,6 +5,7 @@ PD-controlled actuator solved implicitly by SAP. `GripperDriver` turns the stati
 actuator's desired state:
 
 - the reference opening moves toward the commanded width at `speed` (the real gripper closes at 20-150 mm/s);
+  an opening command starts it from the measured opening, so a gripper squeezing an object lets go at once;
 - the desired finger position is kept within `2 * force_limit / kp` of the measured one, so that a blocked
   finger (closed on an object) pushes with exactly the force limit: the joint force 2 F splits into F per jaw
   through the coupler. This is how the real gripper behaves: it closes at a set speed and squeezes with a set
@@ -58,6 +59,11 @@ class GripperDriver(LeafSystem):
         ref = context.get_discrete_state(self._ref).GetAtIndex(0)
         step = self._speed * self._period
         target = self._commanded_width(context)
+        if target > ref:
+            # Opening starts from where the fingers are: a reference left behind them by a squeeze (closing on an
+            # object drives it on to the commanded width) would otherwise first have to climb back, holding the
+            # object for that long (0.4 s after a 4 cm grasp at 0.1 m/s).
+            ref = max(ref, min(float(self._state_port.Eval(context)[0]), target))
         discrete_state.get_mutable_vector(self._ref).SetAtIndex(0, ref + np.clip(target - ref, -step, step))
 
     def _CalcDesiredState(self, context, output: BasicVector):

@@ -19,7 +19,7 @@ def in_bin(p_W: np.ndarray) -> bool:
 
 
 @pytest.mark.slow
-def test_single_box_ends_in_the_bin(tmp_path):
+def test_single_box_ends_in_the_bin_dropped_low_and_let_go_before_the_arm_moves_away(tmp_path):
     box = tmp_path / "box.obj"
     trimesh.creation.box(extents=[0.05, 0.04, 0.06]).export(box)
     scene = Scene(objects=[SceneObject(name="user/box", mesh_file=str(box), mesh_density=800.0,
@@ -29,17 +29,39 @@ def test_single_box_ends_in_the_bin(tmp_path):
     diagram, parts = build_pipeline(config, scene=scene)
     simulator = Simulator(diagram)
     context = simulator.get_mutable_context()
+    plant = parts.station_parts.plant
+    plant_context = plant.GetMyContextFromRoot(context)
+    body, tcp = parts.station_parts.object_bodies[0], plant.GetFrameByName("tcp")
     done = diagram.GetOutputPort("done")
+    log = []  # time, tool position, opening width, box position
     t = 0.0
     while t < 25.0 and done.Eval(context)[0] < 0.5:
-        t += 0.5
+        t = round(t + 0.05, 6)
         simulator.AdvanceTo(t)
+        width = sum(plant.GetJointByName(j).GetOnePosition(plant_context)
+                    for j in ("left_finger_joint", "right_finger_joint"))
+        log.append((t, tcp.CalcPoseInWorld(plant_context).translation(), width,
+                    plant.EvalBodyPoseInWorld(plant_context, body).translation()))
     reports = diagram.GetOutputPort("attempts").Eval(context)
     assert len(reports) == 1, reports
     assert reports[0].outcome == "released", reports[0].reason
-    plant = parts.station_parts.plant
-    p_W = plant.EvalBodyPoseInWorld(plant.GetMyContextFromRoot(context), parts.station_parts.object_bodies[0])
+    p_W = plant.EvalBodyPoseInWorld(plant_context, body)
     assert in_bin(p_W.translation()), f"box ended at {p_W.translation()}"
+    # The drop: the tool stops over the bin's centre, low enough for a short fall (the fixed height was 0.30 m)
+    # and high enough that the box, 6 cm tall and grasped from above, clears the rim.
+    c = X_WBIN.translation()
+    over = [k for k, (_, p_T, _, _) in enumerate(log) if np.linalg.norm(p_T[:2] - c[:2]) < 0.005]
+    assert over, "the tool never reached the drop point"
+    k_drop = over[0]
+    z_drop = log[k_drop][1][2]
+    assert BIN_INNER[2] + 0.06 < z_drop < 0.25, z_drop
+    assert log[k_drop][3][2] - 0.03 > BIN_INNER[2] + 0.005  # the box's bottom above the rim on arrival
+    # The let-go: the tool leaves the drop point sideways only once the jaws are open and the box has fallen.
+    k_leave = next(k for k in range(k_drop, len(log)) if np.linalg.norm(log[k][1][:2] - log[k_drop][1][:2]) > 0.01)
+    t_leave, p_T, width, p_box = log[k_leave]
+    assert width > 0.08, (t_leave, width)
+    assert in_bin(p_box) and p_box[2] < BIN_INNER[2] / 2, (t_leave, p_box)
+    assert p_T[2] > z_drop + 0.05  # it went straight up first
 
 
 def test_selection_reports_why_nothing_was_picked():
@@ -165,6 +187,40 @@ def test_the_arm_is_checked_along_the_approach_and_lift_and_another_ik_branch_ta
     assert scene.arm_path_clear([result.plan.q_pre, result.plan.q_grasp, result.plan.q_lift])
 
 
+def test_the_drop_height_follows_how_far_the_held_object_reaches_below_the_tool():
+    from scipy.spatial.transform import Rotation
+
+    from planning.pick import held_object_points
+
+    down = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]])  # approach -z (grasp frame G's axes)
+    # The seen top of a 10 cm tall box (4 x 4 cm), grasped from above 2 cm below its top: the fingertips (the tool)
+    # are `depth` further down, at z = 0.07, and the box reaches from there to the table.
+    rng = np.random.default_rng(1)
+    top = np.column_stack([rng.uniform(0.48, 0.52, 300), rng.uniform(-0.02, 0.02, 300), np.full(300, 0.10)])
+    X_WG = np.eye(4)
+    X_WG[:3, :3], X_WG[:3, 3] = down, [0.5, 0.0, 0.08]
+    points_T, below = held_object_points(top, X_WG, width=0.04, depth=0.01)
+    assert points_T.shape == (300, 3)
+    assert below == pytest.approx(0.07, abs=1e-9)
+    np.testing.assert_allclose(points_T[:, 2], -0.03, atol=1e-9)  # 3 cm behind the fingertips along T.z
+    # Grasped 45 deg off vertical: the box turns with the tool, and its lowest point once the tool points down is
+    # the bottom corner farthest along the approach (a, through the fingertips at p_tool).
+    X_WG[:3, :3] = Rotation.from_euler("y", 45, degrees=True).as_matrix() @ down
+    _, tilted = held_object_points(top, X_WG, width=0.04, depth=0.01)
+    a = X_WG[:3, 0]
+    p_tool = X_WG[:3, 3] + 0.01 * a
+    corners = np.array([[x, y, z] for x in (0.48, 0.52) for y in (-0.02, 0.02) for z in (0.0, 0.10)])
+    assert tilted == pytest.approx(float(np.max((corners - p_tool) @ a)), abs=0.002)
+    assert tilted < below  # its shadow's far edge is nearer than the table below the tip
+    # Nothing seen near the grasp: the height of the fingertips at the grasp bounds it.
+    none, fallback = held_object_points(top + [1.0, 0.0, 0.0], X_WG, width=0.04, depth=0.01)
+    assert none is None and fallback == pytest.approx(p_tool[2], abs=1e-9)
+    config = PickConfig()
+    assert config.drop_height_for(below) == pytest.approx(BIN_INNER[2] + config.drop_clearance + 0.07)
+    assert config.drop_height_for(0.0) == pytest.approx(BIN_INNER[2] + config.drop_clearance)
+    assert config.drop_height_for(1.0) == config.drop_height
+
+
 def test_bad_pick_config_names_the_field():
     with pytest.raises(ValueError, match="prefer_tilt_deg"):
         PickConfig(prefer_tilt_deg=200.0)
@@ -174,6 +230,10 @@ def test_bad_pick_config_names_the_field():
         PickConfig(grip_force=500.0)
     with pytest.raises(ValueError, match="sweep_min_points"):
         PickConfig(sweep_min_points=0)
+    with pytest.raises(ValueError, match="drop_height >= the bin's wall height"):
+        PickConfig(drop_height=0.1)
+    with pytest.raises(ValueError, match="carry_speed_factor"):
+        PickConfig(carry_speed_factor=0.0)
 
 
 def test_planner_goes_around_an_observed_obstacle_in_the_planning_scene():
