@@ -353,7 +353,6 @@ class PickAndPlaceController(LeafSystem):
                                        prerequisites_of_calc={self.abstract_state_ticket(self._mode)})
         self.DeclareVectorOutputPort("done", 1, self._CalcDone,
                                      prerequisites_of_calc={self.abstract_state_ticket(self._mode)})
-        self._bin_q = None
 
     # ---- outputs ------------------------------------------------------------------------------------------
     def _CalcArm(self, context, output):
@@ -404,7 +403,7 @@ class PickAndPlaceController(LeafSystem):
             mode.attempt += 1
 
         def go_home_then(next_phase: str) -> None:
-            traj = self._plan_joint_move(q_cmd(), self._q_home, mode.obstacles, attached=None)
+            traj = self._plan_in(self._scene(mode.obstacles), q_cmd(), self._q_home)
             start(next_phase, traj if traj is not None else self._straight(q_cmd(), self._q_home))
 
         def q_cmd() -> np.ndarray:
@@ -448,12 +447,10 @@ class PickAndPlaceController(LeafSystem):
                 else:
                     attached, below = held_object_points(
                         mode.points, mode.plan.X_WG, mode.plan.width, mode.plan.depth)
-                    q_bin = self._bin_configuration(q_cmd(), below)
                     # The object now travels with the gripper: its old voxels are not obstacles any more.
                     without_target = obstacle_boxes(mode.points, cfg.collision, ignore_near=[
                         (mode.plan.X_WG[:3, 3], mode.plan.width / 2 + 0.03)])
-                    traj = None if q_bin is None else self._plan_joint_move(
-                        q_cmd(), q_bin, without_target, attached, speed_factor=cfg.carry_speed_factor)
+                    traj = self._plan_carry(q_cmd(), below, without_target, attached)
                     if traj is None:
                         mode.width_cmd = cfg.open_width
                         finish("failed", "carry to the bin: no collision-free plan")
@@ -505,12 +502,21 @@ class PickAndPlaceController(LeafSystem):
         if selection.plan is not None:
             mode.current.grasp = [float(v) for v in grasps.take([selection.plan.grasp_index]).to_rows()[0]]
 
-    def _bin_configuration(self, q_ref: np.ndarray, below: float):
-        X_WT = np.eye(4)
-        X_WT[:3, :3] = R_WT_DOWN.matrix()
-        X_WT[:3, 3] = X_WBIN.translation() + np.array([0.0, 0.0, self._config.drop_height_for(below)])
-        result = solve_tool_pose(X_WT, q_ref)
-        return result.q if result.ok else None
+    def _plan_carry(self, q_from: np.ndarray, below: float, obstacles: np.ndarray, attached):
+        """The timed carry from q_from to the drop over the bin (see `PickConfig.drop_height_for`), or None. Of the
+        drop pose's IK solutions the closest collision-free one is the goal (the closest of all can lay the arm in
+        the bin at a low drop); when there is none or no plan reaches it, the highest drop (`drop_height`) is tried."""
+        cfg = self._config
+        scene = self._scene(obstacles, attached)
+        for height in dict.fromkeys([cfg.drop_height_for(below), cfg.drop_height]):
+            X_WT = np.eye(4)
+            X_WT[:3, :3] = R_WT_DOWN.matrix()
+            X_WT[:3, 3] = X_WBIN.translation() + np.array([0.0, 0.0, height])
+            ik = solve_tool_pose(X_WT, q_from)
+            q_drop = next((q for q in (ik.solutions if ik.ok else []) if scene.is_valid(q)), None)
+            if q_drop is not None and (traj := self._plan_in(scene, q_from, q_drop, cfg.carry_speed_factor)):
+                return traj
+        return None
 
     def _raised(self, q: np.ndarray, height: float):
         """The configuration with the tool `height` m straight above where it is at q (same orientation), or None
@@ -522,11 +528,14 @@ class PickAndPlaceController(LeafSystem):
         result = solve_tool_pose(X_WT, q)
         return result.q if result.ok and np.max(np.abs(result.q - q)) < 1.0 else None
 
-    def _plan_joint_move(self, q_from, q_to, obstacles, attached, speed_factor: float | None = None):
+    def _scene(self, obstacles, attached=None) -> PlanningScene:
         cfg = self._config
-        scene = PlanningScene.build(self._scenario, obstacles if obstacles is not None else np.zeros((0, 3)),
-                                    cfg.collision.voxel, attached=(attached, 0.01) if attached is not None else None,
-                                    config=cfg.collision)
+        return PlanningScene.build(self._scenario, obstacles if obstacles is not None else np.zeros((0, 3)),
+                                   cfg.collision.voxel, attached=(attached, 0.01) if attached is not None else None,
+                                   config=cfg.collision)
+
+    def _plan_in(self, scene: PlanningScene, q_from, q_to, speed_factor: float | None = None):
+        cfg = self._config
         result = plan(q_from, [q_to], scene.is_valid, scene.edge_valid, ur5e.Q_LOWER, ur5e.Q_UPPER, cfg.planner)
         if not result.ok:
             return None
