@@ -48,6 +48,13 @@ class PickConfig:
     # went into the bin are tried last: the same view gives the same detection, and the same grasp fails again.
     avoid_failed_distance: float = 0.02
     avoid_failed_angle_deg: float = 30.0
+    # Each grasp is executed up to `extra_depth` deeper than detected (the fingertips further along the approach,
+    # the grasp point kept), as far as keeps the fingertips `table_band` above the table, when the deeper gripper's
+    # approach and lift sweep through no observed point; otherwise as detected. The detector's 1 cm depth (chosen
+    # for its benchmark AP, which counts a graze of the scene as a failed grasp) touches an object with the last
+    # centimetre of the 3.8 cm pads only: in earlier trial runs grasps on cones and other rounded shapes lying on
+    # the table squeezed them out from above their widest section (the jaws closed on nothing) or slipped.
+    extra_depth: float = 0.02
     pregrasp_distance: float = 0.08  # m back along the approach
     lift_height: float = 0.15  # m straight up after closing
     # Observed points less than this above the table top (z = 0) are the table: the approach and lift sweeps
@@ -101,6 +108,8 @@ class PickConfig:
               f"grip_force must be in [{gripper_model.FORCE_MIN}, {gripper_model.FORCE_MAX}] N, got {self.grip_force}")
         check(0.0 <= self.close_width < self.empty_width < self.open_width <= gripper_model.STROKE,
               "widths must satisfy 0 <= close_width < empty_width < open_width <= the stroke")
+        check(0.0 <= self.extra_depth <= gripper_model.PAD_LENGTH,
+              f"extra_depth must be in [0, {gripper_model.PAD_LENGTH}] m (the pad length), got {self.extra_depth}")
         check(self.pregrasp_distance >= 0.0 and self.lift_height >= 0.0,
               "pregrasp_distance and lift_height must be >= 0")
         check(self.drop_clearance >= 0.0 and self.drop_height >= BIN_INNER[2] + self.drop_clearance,
@@ -195,6 +204,17 @@ def preferred_order(grasps_W: GraspSet, n: int, config: PickConfig, avoid=()) ->
     return np.argsort(2 * near + ~preferred, kind="stable")
 
 
+def deepened(grasps_W: GraspSet, config: PickConfig) -> GraspSet:
+    """The grasps with their depth grown by up to `config.extra_depth`: as far as keeps the fingertips
+    `config.table_band` above the table top (z = 0), never less deep than detected."""
+    a_z = grasps_W.R[:, 2, 0]  # world z of the approach axis
+    tip_z = grasps_W.t[:, 2] + grasps_W.depth * a_z
+    room = np.where(a_z < -1e-6, (tip_z - config.table_band) / np.maximum(-a_z, 1e-6), np.inf)
+    out = grasps_W.take(np.arange(len(grasps_W)))
+    out.depth = grasps_W.depth + np.clip(room, 0.0, config.extra_depth)
+    return out
+
+
 def select_and_plan(grasps_W: GraspSet, q_now: np.ndarray, scene: PlanningScene, points_W: np.ndarray,
                     config: PickConfig, avoid=()) -> SelectionResult:
     """The first of the top `config.max_candidates` grasps, in `preferred_order` (upright ones first, those near a
@@ -211,17 +231,21 @@ def select_and_plan(grasps_W: GraspSet, q_now: np.ndarray, scene: PlanningScene,
     n = min(config.max_candidates, len(grasps_W))
     points_W = np.asarray(points_W, dtype=float).reshape(-1, 3)
     above_table = PointChecker(points_W[points_W[:, 2] >= config.table_band])
+    deeper = deepened(grasps_W, config)
     for tried, i in enumerate(preferred_order(grasps_W, n, config, avoid), start=1):
         X_WG = grasps_W.X[i]
-        depth = float(grasps_W.depth[i])
         approach = X_WG[:3, 0]
         X_pre = _offset_along(X_WG, -config.pregrasp_distance * approach)
         X_lift = _offset_along(X_WG, np.array([0.0, 0.0, config.lift_height]))
-        if _sweep_collides(grasps_W, i, above_table, -approach, config.pregrasp_distance,
-                           config.sweep_min_points) or _sweep_collides(
-                grasps_W, i, above_table, np.array([0.0, 0.0, 1.0]), config.lift_height, config.sweep_min_points):
+        variants = [deeper, grasps_W] if deeper.depth[i] > grasps_W.depth[i] + 1e-4 else [grasps_W]
+        clear = next((g for g in variants if not (
+            _sweep_collides(g, i, above_table, -approach, config.pregrasp_distance, config.sweep_min_points)
+            or _sweep_collides(g, i, above_table, np.array([0.0, 0.0, 1.0]), config.lift_height,
+                               config.sweep_min_points))), None)
+        if clear is None:
             fail("approach or lift sweeps the gripper through observed points")
             continue
+        depth = float(clear.depth[i])
         # Each valid pre-grasp configuration in turn (closest first) with its grasp and lift: the arm moves
         # between them in straight joint-space segments, so its links are checked along those too (in earlier
         # trial runs a far branch of the IK put the pre-grasp 8 cm above the grasp with the elbow beside the
@@ -500,7 +524,9 @@ class PickAndPlaceController(LeafSystem):
                                      start_time=t, candidates_tried=selection.tried)
         mode.plan = selection.plan
         if selection.plan is not None:
-            mode.current.grasp = [float(v) for v in grasps.take([selection.plan.grasp_index]).to_rows()[0]]
+            row = grasps.take([selection.plan.grasp_index]).to_rows()[0]
+            row[3] = selection.plan.depth  # the depth executed (see PickConfig.extra_depth)
+            mode.current.grasp = [float(v) for v in row]
 
     def _plan_carry(self, q_from: np.ndarray, below: float, obstacles: np.ndarray, attached):
         """The timed carry from q_from to the drop over the bin (see `PickConfig.drop_height_for`), or None. Of the

@@ -54,7 +54,7 @@ def test_single_box_ends_in_the_bin_dropped_low_and_let_go_before_the_arm_moves_
     assert over, "the tool never reached the drop point"
     k_drop = over[0]
     z_drop = log[k_drop][1][2]
-    assert BIN_INNER[2] + 0.06 < z_drop < 0.25, z_drop
+    assert BIN_INNER[2] + PickConfig().drop_clearance - 0.002 < z_drop < 0.25, z_drop
     assert log[k_drop][3][2] - 0.03 > BIN_INNER[2] + 0.005  # the box's bottom above the rim on arrival
     # The let-go: the tool leaves the drop point sideways only once the jaws are open and the box has fallen.
     k_leave = next(k for k in range(k_drop, len(log)) if np.linalg.norm(log[k][1][:2] - log[k_drop][1][:2]) > 0.01)
@@ -119,6 +119,36 @@ def test_sweep_takes_noisy_table_points_as_the_table_and_lets_a_graze_by():
     three = finger + np.array([[0, 0, 0], [0, 0.002, 0], [0, -0.002, 0]])
     hit = select_and_plan(grasp(0.04), q_home, scene, three, PickConfig())
     assert hit.plan is None and "sweeps the gripper through observed points x1" in hit.reason
+
+
+def test_grasps_are_executed_deeper_when_the_deeper_gripper_is_clear():
+    from flexlog.grasp import GraspSet
+    from planning.collision import PlanningScene
+    from planning.pick import deepened, select_and_plan
+
+    config = PickConfig()  # extra_depth 2 cm, fingertips kept table_band (6 mm) above the table
+    down = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]])  # approach -z, jaw along world x
+    side = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])  # approach +x
+    # Fingertips (grasp point z - depth) at 4 cm, 1.5 cm and 4 mm above the table, and a sideways approach.
+    grasps = GraspSet(np.stack([down, down, down, side]), [[0.5, 0, 0.05], [0.5, 0, 0.025], [0.5, 0, 0.014],
+                                                          [0.5, 0, 0.05]], [0.04] * 4, [0.01] * 4, frame="W")
+    np.testing.assert_allclose(deepened(grasps, config).depth, [0.03, 0.01 + 0.009, 0.01, 0.03], atol=1e-12)
+    np.testing.assert_allclose(grasps.depth, 0.01)  # the detected set is left as it was
+    assert np.all(deepened(grasps, PickConfig(extra_depth=0.0)).depth == grasps.depth)
+
+    scenario = load_scenario("empty")
+    scene = PlanningScene.build(scenario, np.zeros((0, 3)), 0.02)
+    q_home = np.asarray(scenario.robot.q0)
+    one = grasps.take([0])
+    free = select_and_plan(one, q_home, scene, np.zeros((0, 3)), config)
+    assert free.plan is not None and free.plan.depth == pytest.approx(0.03), free.reason
+    # Observed points where the deeper fingers would go (inside a finger, 1 cm below the detected fingertips):
+    # the grasp goes ahead as detected.
+    finger = np.array([0.5 + 0.04 / 2 + 0.005, 0.0, 0.03]) + np.array([[0, 0, 0], [0, 0.002, 0], [0, -0.002, 0]])
+    blocked = select_and_plan(one, q_home, scene, finger, config)
+    assert blocked.plan is not None and blocked.plan.depth == pytest.approx(0.01), blocked.reason
+    with pytest.raises(ValueError, match="extra_depth"):
+        PickConfig(extra_depth=0.05)
 
 
 def test_upright_grasps_that_open_less_than_the_stroke_are_tried_first():
