@@ -18,14 +18,22 @@ from station.station import make_station_with_parts
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
 
-def screenshot(html_path, png_path, tmp_path, size=(960, 720)):
-    """Opens `html_path` in headless Chromium and writes a screenshot; returns the image (BGR)."""
-    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--use-gl=swiftshader",
-           "--enable-unsafe-swiftshader", "--disable-quic", "--no-first-run",
-           "--disable-background-networking", "--disable-component-update", "--disable-sync",
-           f"--user-data-dir={tmp_path / 'chromium-profile'}", f"--window-size={size[0]},{size[1]}",
-           "--virtual-time-budget=8000", f"--screenshot={png_path}", f"file://{html_path}"]
-    subprocess.run(cmd, check=True, capture_output=True, timeout=120)
+def screenshot(html_path, png_path, tmp_path, size=(960, 720), tries=2):
+    """Opens `html_path` in headless Chromium and writes a screenshot; returns the image (BGR). Headless Chromium
+    with a virtual time budget now and then never exits (seen once in a full test run on a loaded 2-core machine;
+    the same page rendered in 7 s alone): such a run is killed after 120 s and retried with a fresh profile."""
+    for attempt in range(tries):
+        cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--use-gl=swiftshader",
+               "--enable-unsafe-swiftshader", "--disable-quic", "--no-first-run",
+               "--disable-background-networking", "--disable-component-update", "--disable-sync",
+               f"--user-data-dir={tmp_path / f'chromium-profile-{attempt}'}", f"--window-size={size[0]},{size[1]}",
+               "--virtual-time-budget=8000", f"--screenshot={png_path}", f"file://{html_path}"]
+        try:
+            subprocess.run(cmd, check=True, capture_output=True, timeout=120)
+            break
+        except subprocess.TimeoutExpired:
+            if attempt == tries - 1:
+                raise
     return cv2.imread(str(png_path))
 
 
