@@ -89,7 +89,7 @@ def test_gripper_holds_a_box_while_the_arm_lifts_20_cm(tmp_path):
     builder.AddSystem(station)
     times = [0.0, 1.2, 2.7, 3.5]
     arm = PiecewisePolynomial.FirstOrderHold(times, np.column_stack([q_grasp, q_grasp, q_lift, q_lift]))
-    width = PiecewisePolynomial.ZeroOrderHold([0.0, 0.2, 3.5], np.array([[0.085, 0.0, 0.0]]))
+    width = PiecewisePolynomial.ZeroOrderHold([0.0, 0.2, 3.6, 4.0], np.array([[0.085, 0.0, 0.085, 0.085]]))
     drive_station(builder, station, arm, width, 40.0)
     diagram = builder.Build()
     simulator = Simulator(diagram)
@@ -119,6 +119,10 @@ def test_gripper_holds_a_box_while_the_arm_lifts_20_cm(tmp_path):
     assert all(info.contact_surface().num_faces() > 1 for info in patches)
     squeeze = sorted(abs(info.F_Ac_W().translational()[1]) for info in patches)
     assert squeeze[0] > 20.0  # about the 40 N grip force per jaw, along the jaw axis
+    # Commanded open at 3.6 s: the jaws open at once (at 0.1 m/s), not after unwinding the squeeze.
+    simulator.AdvanceTo(3.8)
+    width_opening = station.GetOutputPort("gripper.state_measured").Eval(station_context)[0]
+    assert width_opening > width_held + 0.01, width_opening
 
 
 def _fixed_station_context(station):
