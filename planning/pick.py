@@ -54,7 +54,10 @@ class PickConfig:
     # for its benchmark AP, which counts a graze of the scene as a failed grasp) touches an object with the last
     # centimetre of the 3.8 cm pads only: in earlier trial runs grasps on cones and other rounded shapes lying on
     # the table squeezed them out from above their widest section (the jaws closed on nothing) or slipped.
+    # When the full extra depth is blocked, `extra_depth_step` less is tried, and so on down to the detected depth
+    # (in the trial run of 2026-12-21 without the steps, 99 of 156 executed FlexLoG grasps went as detected).
     extra_depth: float = 0.02
+    extra_depth_step: float = 0.005
     pregrasp_distance: float = 0.08  # m back along the approach
     lift_height: float = 0.15  # m straight up after closing
     # Observed points less than this above the table top (z = 0) are the table: the approach and lift sweeps
@@ -110,6 +113,7 @@ class PickConfig:
               "widths must satisfy 0 <= close_width < empty_width < open_width <= the stroke")
         check(0.0 <= self.extra_depth <= gripper_model.PAD_LENGTH,
               f"extra_depth must be in [0, {gripper_model.PAD_LENGTH}] m (the pad length), got {self.extra_depth}")
+        check(self.extra_depth_step > 0.0, f"extra_depth_step must be > 0 m, got {self.extra_depth_step}")
         check(self.pregrasp_distance >= 0.0 and self.lift_height >= 0.0,
               "pregrasp_distance and lift_height must be >= 0")
         check(self.drop_clearance >= 0.0 and self.drop_height >= BIN_INNER[2] + self.drop_clearance,
@@ -204,14 +208,15 @@ def preferred_order(grasps_W: GraspSet, n: int, config: PickConfig, avoid=()) ->
     return np.argsort(2 * near + ~preferred, kind="stable")
 
 
-def deepened(grasps_W: GraspSet, config: PickConfig) -> GraspSet:
-    """The grasps with their depth grown by up to `config.extra_depth`: as far as keeps the fingertips
-    `config.table_band` above the table top (z = 0), never less deep than detected."""
+def deepened(grasps_W: GraspSet, config: PickConfig, extra: float | None = None) -> GraspSet:
+    """The grasps with their depth grown by up to `extra` (default `config.extra_depth`): as far as keeps the
+    fingertips `config.table_band` above the table top (z = 0), never less deep than detected."""
+    extra = config.extra_depth if extra is None else extra
     a_z = grasps_W.R[:, 2, 0]  # world z of the approach axis
     tip_z = grasps_W.t[:, 2] + grasps_W.depth * a_z
     room = np.where(a_z < -1e-6, (tip_z - config.table_band) / np.maximum(-a_z, 1e-6), np.inf)
     out = grasps_W.take(np.arange(len(grasps_W)))
-    out.depth = grasps_W.depth + np.clip(room, 0.0, config.extra_depth)
+    out.depth = grasps_W.depth + np.clip(room, 0.0, extra)
     return out
 
 
@@ -231,13 +236,20 @@ def select_and_plan(grasps_W: GraspSet, q_now: np.ndarray, scene: PlanningScene,
     n = min(config.max_candidates, len(grasps_W))
     points_W = np.asarray(points_W, dtype=float).reshape(-1, 3)
     above_table = PointChecker(points_W[points_W[:, 2] >= config.table_band])
-    deeper = deepened(grasps_W, config)
+    # The deeper variants, deepest first (each step `extra_depth_step` less), then the detected grasps.
+    steps = np.arange(config.extra_depth, 1e-9, -config.extra_depth_step)
+    deeper = [deepened(grasps_W, config, e) for e in steps]
     for tried, i in enumerate(preferred_order(grasps_W, n, config, avoid), start=1):
         X_WG = grasps_W.X[i]
         approach = X_WG[:3, 0]
         X_pre = _offset_along(X_WG, -config.pregrasp_distance * approach)
         X_lift = _offset_along(X_WG, np.array([0.0, 0.0, config.lift_height]))
-        variants = [deeper, grasps_W] if deeper.depth[i] > grasps_W.depth[i] + 1e-4 else [grasps_W]
+        variants, depths = [], []
+        for g in deeper + [grasps_W]:  # the distinct depths, deepest first
+            if g is grasps_W or (g.depth[i] > grasps_W.depth[i] + 1e-4
+                                 and all(abs(g.depth[i] - d) > 1e-4 for d in depths)):
+                variants.append(g)
+                depths.append(g.depth[i])
         clear = next((g for g in variants if not (
             _sweep_collides(g, i, above_table, -approach, config.pregrasp_distance, config.sweep_min_points)
             or _sweep_collides(g, i, above_table, np.array([0.0, 0.0, 1.0]), config.lift_height,

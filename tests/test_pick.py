@@ -142,13 +142,21 @@ def test_grasps_are_executed_deeper_when_the_deeper_gripper_is_clear():
     one = grasps.take([0])
     free = select_and_plan(one, q_home, scene, np.zeros((0, 3)), config)
     assert free.plan is not None and free.plan.depth == pytest.approx(0.03), free.reason
-    # Observed points where the deeper fingers would go (inside a finger, 1 cm below the detected fingertips):
-    # the grasp goes ahead as detected.
-    finger = np.array([0.5 + 0.04 / 2 + 0.005, 0.0, 0.03]) + np.array([[0, 0, 0], [0, 0.002, 0], [0, -0.002, 0]])
-    blocked = select_and_plan(one, q_home, scene, finger, config)
+    # Observed points where the deeper fingers would go (inside a finger, 8 mm below the detected fingertips):
+    # the grasp goes 5 mm deeper, the deepest step that keeps the fingers above them.
+    finger = np.array([0.5 + 0.04 / 2 + 0.005, 0.0, 0.0]) + np.array([[0, 0, 0], [0, 0.002, 0], [0, -0.002, 0]])
+    partly = select_and_plan(one, q_home, scene, finger + [0, 0, 0.032], config)
+    assert partly.plan is not None and partly.plan.depth == pytest.approx(0.015), partly.reason
+    # 4 mm below them: every step is blocked, and the grasp goes ahead as detected.
+    blocked = select_and_plan(one, q_home, scene, finger + [0, 0, 0.036], config)
     assert blocked.plan is not None and blocked.plan.depth == pytest.approx(0.01), blocked.reason
+    # One step of 2 cm: all or nothing.
+    coarse = select_and_plan(one, q_home, scene, finger + [0, 0, 0.032], PickConfig(extra_depth_step=0.02))
+    assert coarse.plan is not None and coarse.plan.depth == pytest.approx(0.01), coarse.reason
     with pytest.raises(ValueError, match="extra_depth"):
         PickConfig(extra_depth=0.05)
+    with pytest.raises(ValueError, match="extra_depth_step"):
+        PickConfig(extra_depth_step=0.0)
 
 
 def test_upright_grasps_that_open_less_than_the_stroke_are_tried_first():
