@@ -56,8 +56,14 @@ class PickConfig:
     # the table squeezed them out from above their widest section (the jaws closed on nothing) or slipped.
     # When the full extra depth is blocked, `extra_depth_step` less is tried, and so on down to the detected depth
     # (in the trial run of 2026-12-21 without the steps, 99 of 156 executed FlexLoG grasps went as detected).
+    # The grasp model's palm lies `back` (2 cm) behind the grasp point, so a deeper grasp's check lets the real
+    # housing (its face 4.5 cm behind the fingertips, 6.5 x 9 cm across against the pads' 2.2 cm) press on the
+    # object: the extra depth also keeps the housing `housing_clearance` behind every observed point in front of
+    # it (of the deeper grasps in the trial runs of 2026-12-21, 4 of 27 with the housing on an object failed, 9 of 178
+    # without).
     extra_depth: float = 0.02
     extra_depth_step: float = 0.005
+    housing_clearance: float = 0.005
     pregrasp_distance: float = 0.08  # m back along the approach
     lift_height: float = 0.15  # m straight up after closing
     # Observed points less than this above the table top (z = 0) are the table: the approach and lift sweeps
@@ -114,6 +120,7 @@ class PickConfig:
         check(0.0 <= self.extra_depth <= gripper_model.PAD_LENGTH,
               f"extra_depth must be in [0, {gripper_model.PAD_LENGTH}] m (the pad length), got {self.extra_depth}")
         check(self.extra_depth_step > 0.0, f"extra_depth_step must be > 0 m, got {self.extra_depth_step}")
+        check(self.housing_clearance >= 0.0, f"housing_clearance must be >= 0 m, got {self.housing_clearance}")
         check(self.pregrasp_distance >= 0.0 and self.lift_height >= 0.0,
               "pregrasp_distance and lift_height must be >= 0")
         check(self.drop_clearance >= 0.0 and self.drop_height >= BIN_INNER[2] + self.drop_clearance,
@@ -220,6 +227,22 @@ def deepened(grasps_W: GraspSet, config: PickConfig, extra: float | None = None)
     return out
 
 
+# The gripper's housing in a grasp frame G (x approach, y closing, z height): its face lies this far behind the
+# fingertips, and it spans |y| <= HOUSING_HALF[0], |z| <= HOUSING_HALF[1] (station/gripper_model.py).
+HOUSING_FACE = gripper_model.FINGERTIP_DISTANCE - gripper_model.COUPLING_THICKNESS - gripper_model.HOUSING_SIZE[2]
+HOUSING_HALF = (gripper_model.HOUSING_SIZE[1] / 2, gripper_model.HOUSING_SIZE[0] / 2)
+
+
+def housing_depth_limit(points_W: np.ndarray, X_WG: np.ndarray, clearance: float) -> float:
+    """The deepest grasp depth (m, grasp point to fingertips) at which the gripper's housing stays `clearance`
+    behind every observed point (n, 3, world) across its face; inf when none is there."""
+    p_G = (np.asarray(points_W, dtype=float).reshape(-1, 3) - X_WG[:3, 3]) @ X_WG[:3, :3]
+    across = (np.abs(p_G[:, 1]) <= HOUSING_HALF[0]) & (np.abs(p_G[:, 2]) <= HOUSING_HALF[1])
+    if not across.any():
+        return np.inf
+    return float(p_G[across, 0].min() + HOUSING_FACE - clearance)
+
+
 def select_and_plan(grasps_W: GraspSet, q_now: np.ndarray, scene: PlanningScene, points_W: np.ndarray,
                     config: PickConfig, avoid=()) -> SelectionResult:
     """The first of the top `config.max_candidates` grasps, in `preferred_order` (upright ones first, those near a
@@ -235,7 +258,8 @@ def select_and_plan(grasps_W: GraspSet, q_now: np.ndarray, scene: PlanningScene,
 
     n = min(config.max_candidates, len(grasps_W))
     points_W = np.asarray(points_W, dtype=float).reshape(-1, 3)
-    above_table = PointChecker(points_W[points_W[:, 2] >= config.table_band])
+    points_above = points_W[points_W[:, 2] >= config.table_band]
+    above_table = PointChecker(points_above)
     # The deeper variants, deepest first (each step `extra_depth_step` less), then the detected grasps.
     steps = np.arange(config.extra_depth, 1e-9, -config.extra_depth_step)
     deeper = [deepened(grasps_W, config, e) for e in steps]
@@ -245,8 +269,9 @@ def select_and_plan(grasps_W: GraspSet, q_now: np.ndarray, scene: PlanningScene,
         X_pre = _offset_along(X_WG, -config.pregrasp_distance * approach)
         X_lift = _offset_along(X_WG, np.array([0.0, 0.0, config.lift_height]))
         variants, depths = [], []
+        limit = housing_depth_limit(points_above, X_WG, config.housing_clearance) if steps.size else np.inf
         for g in deeper + [grasps_W]:  # the distinct depths, deepest first
-            if g is grasps_W or (g.depth[i] > grasps_W.depth[i] + 1e-4
+            if g is grasps_W or (grasps_W.depth[i] + 1e-4 < g.depth[i] <= limit + 1e-6
                                  and all(abs(g.depth[i] - d) > 1e-4 for d in depths)):
                 variants.append(g)
                 depths.append(g.depth[i])

@@ -124,7 +124,7 @@ def test_sweep_takes_noisy_table_points_as_the_table_and_lets_a_graze_by():
 def test_grasps_are_executed_deeper_when_the_deeper_gripper_is_clear():
     from flexlog.grasp import GraspSet
     from planning.collision import PlanningScene
-    from planning.pick import deepened, select_and_plan
+    from planning.pick import deepened, housing_depth_limit, select_and_plan
 
     config = PickConfig()  # extra_depth 2 cm, fingertips kept table_band (6 mm) above the table
     down = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]])  # approach -z, jaw along world x
@@ -150,6 +150,14 @@ def test_grasps_are_executed_deeper_when_the_deeper_gripper_is_clear():
     # 4 mm below them: every step is blocked, and the grasp goes ahead as detected.
     blocked = select_and_plan(one, q_home, scene, finger + [0, 0, 0.036], config)
     assert blocked.plan is not None and blocked.plan.depth == pytest.approx(0.01), blocked.reason
+    # Points across the housing's face but outside the fingers and palm (2.5 cm beside the pads, 3.5 cm above the
+    # detected fingertips): the housing (4.5 cm behind the fingertips) may come no closer than 5 mm to them, so the
+    # grasp goes at most 0.5 cm deeper; without them, 2 cm.
+    beside = np.array([0.5, 0.025, 0.075]) + np.array([[0, 0, 0], [0.002, 0, 0], [-0.002, 0, 0]])
+    assert housing_depth_limit(beside, one.X[0], 0.005) == pytest.approx(0.015)
+    housed = select_and_plan(one, q_home, scene, beside, config)
+    assert housed.plan is not None and housed.plan.depth == pytest.approx(0.015), housed.reason
+    assert housing_depth_limit(beside + [0, 0.05, 0], one.X[0], 0.005) == np.inf  # beyond the housing's side
     # One step of 2 cm: all or nothing.
     coarse = select_and_plan(one, q_home, scene, finger + [0, 0, 0.032], PickConfig(extra_depth_step=0.02))
     assert coarse.plan is not None and coarse.plan.depth == pytest.approx(0.01), coarse.reason
