@@ -56,11 +56,11 @@ class PickConfig:
     # the table squeezed them out from above their widest section (the jaws closed on nothing) or slipped.
     # When the full extra depth is blocked, `extra_depth_step` less is tried, and so on down to the detected depth
     # (in the trial run of 2026-12-21 without the steps, 99 of 156 executed FlexLoG grasps went as detected).
-    # The grasp model's palm lies `back` (2 cm) behind the grasp point, so a deeper grasp's check lets the real
-    # housing (its face 4.5 cm behind the fingertips, 6.5 x 9 cm across against the pads' 2.2 cm) press on the
-    # object: the extra depth also keeps the housing `housing_clearance` behind every observed point in front of
-    # it (of the deeper grasps in the trial runs of 2026-12-21, 4 of 27 with the housing on an object failed, 9 of 178
-    # without).
+    # The sweeps' gripper boxes (the grasp model's: fingers 2.2 cm across, the palm 2 cm behind the grasp point)
+    # miss the real housing, whose face is 4.5 cm behind the fingertips and 6.5 x 9 cm across: a grasp 2 cm deeper
+    # can press it on the object. The extra depth also keeps the housing `housing_clearance` behind every observed
+    # point across its face (of the deeper grasps in the trial runs of 2026-12-21, 5 of 28 with the housing on an
+    # object failed, 9 of 182 without).
     extra_depth: float = 0.02
     extra_depth_step: float = 0.005
     housing_clearance: float = 0.005
