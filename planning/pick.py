@@ -196,6 +196,16 @@ def _sweep_collides(grasps_W: GraspSet, i: int, points: PointChecker, direction:
     return bool((points.check(sweep, min_between=0).n_colliding >= min_points).any())
 
 
+def _sweeps_clear(grasp: GraspSet, depth: float, points: PointChecker, config: PickConfig) -> bool:
+    """Whether the one grasp of `grasp`, executed at `depth` (set on it), approaches from the pre-grasp and lifts
+    without its gripper boxes holding `config.sweep_min_points` observed points or reaching below the table."""
+    grasp.depth = np.array([depth])
+    approach = grasp.R[0, :, 0]
+    return not (_sweep_collides(grasp, 0, points, -approach, config.pregrasp_distance, config.sweep_min_points)
+                or _sweep_collides(grasp, 0, points, np.array([0.0, 0.0, 1.0]), config.lift_height,
+                                   config.sweep_min_points))
+
+
 def preferred_order(grasps_W: GraspSet, n: int, config: PickConfig, avoid=()) -> np.ndarray:
     """Indices of the first n ranked grasps: those within `config.prefer_tilt_deg` of a straight-down approach and
     `config.prefer_width` first, then the others, then those near a grasp of `avoid` (world 4x4 poses of grasps
@@ -215,16 +225,14 @@ def preferred_order(grasps_W: GraspSet, n: int, config: PickConfig, avoid=()) ->
     return np.argsort(2 * near + ~preferred, kind="stable")
 
 
-def deepened(grasps_W: GraspSet, config: PickConfig, extra: float | None = None) -> GraspSet:
-    """The grasps with their depth grown by up to `extra` (default `config.extra_depth`): as far as keeps the
+def deeper_depths(grasps_W: GraspSet, config: PickConfig, extra: float | None = None) -> np.ndarray:
+    """(K,) the grasps' depths grown by up to `extra` (default `config.extra_depth`): as far as keeps the
     fingertips `config.table_band` above the table top (z = 0), never less deep than detected."""
     extra = config.extra_depth if extra is None else extra
     a_z = grasps_W.R[:, 2, 0]  # world z of the approach axis
     tip_z = grasps_W.t[:, 2] + grasps_W.depth * a_z
     room = np.where(a_z < -1e-6, (tip_z - config.table_band) / np.maximum(-a_z, 1e-6), np.inf)
-    out = grasps_W.take(np.arange(len(grasps_W)))
-    out.depth = grasps_W.depth + np.clip(room, 0.0, extra)
-    return out
+    return grasps_W.depth + np.clip(room, 0.0, extra)
 
 
 # The gripper's housing in a grasp frame G (x approach, y closing, z height): its face lies this far behind the
@@ -260,29 +268,28 @@ def select_and_plan(grasps_W: GraspSet, q_now: np.ndarray, scene: PlanningScene,
     points_W = np.asarray(points_W, dtype=float).reshape(-1, 3)
     points_above = points_W[points_W[:, 2] >= config.table_band]
     above_table = PointChecker(points_above)
-    # The deeper variants, deepest first (each step `extra_depth_step` less), then the detected grasps.
+    # The depths of each grasp's deeper variants, deepest first (each step `extra_depth_step` less): (steps, K).
     steps = np.arange(config.extra_depth, 1e-9, -config.extra_depth_step)
-    deeper = [deepened(grasps_W, config, e) for e in steps]
+    deeper = np.array([deeper_depths(grasps_W, config, e) for e in steps]).reshape(len(steps), len(grasps_W))
     for tried, i in enumerate(preferred_order(grasps_W, n, config, avoid), start=1):
         X_WG = grasps_W.X[i]
         approach = X_WG[:3, 0]
         X_pre = _offset_along(X_WG, -config.pregrasp_distance * approach)
         X_lift = _offset_along(X_WG, np.array([0.0, 0.0, config.lift_height]))
-        variants, depths = [], []
-        limit = housing_depth_limit(points_above, X_WG, config.housing_clearance) if steps.size else np.inf
-        for g in deeper + [grasps_W]:  # the distinct depths, deepest first
-            if g is grasps_W or (grasps_W.depth[i] + 1e-4 < g.depth[i] <= limit + 1e-6
-                                 and all(abs(g.depth[i] - d) > 1e-4 for d in depths)):
-                variants.append(g)
-                depths.append(g.depth[i])
-        clear = next((g for g in variants if not (
-            _sweep_collides(g, i, above_table, -approach, config.pregrasp_distance, config.sweep_min_points)
-            or _sweep_collides(g, i, above_table, np.array([0.0, 0.0, 1.0]), config.lift_height,
-                               config.sweep_min_points))), None)
-        if clear is None:
+        detected = float(grasps_W.depth[i])
+        depths = []  # the distinct deeper depths the housing allows, deepest first, then the detected one
+        candidates = deeper[:, i][deeper[:, i] > detected + 1e-4]
+        if candidates.size:
+            limit = housing_depth_limit(points_above, X_WG, config.housing_clearance)
+            for d in candidates[candidates <= limit + 1e-6]:
+                if all(abs(d - e) > 1e-4 for e in depths):
+                    depths.append(float(d))
+        depths.append(detected)
+        grasp = grasps_W.take([i])
+        depth = next((d for d in depths if _sweeps_clear(grasp, d, above_table, config)), None)
+        if depth is None:
             fail("approach or lift sweeps the gripper through observed points")
             continue
-        depth = float(clear.depth[i])
         # Each valid pre-grasp configuration in turn (closest first) with its grasp and lift: the arm moves
         # between them in straight joint-space segments, so its links are checked along those too (in earlier
         # trial runs a far branch of the IK put the pre-grasp 8 cm above the grasp with the elbow beside the

@@ -124,7 +124,7 @@ def test_sweep_takes_noisy_table_points_as_the_table_and_lets_a_graze_by():
 def test_grasps_are_executed_deeper_when_the_deeper_gripper_is_clear():
     from flexlog.grasp import GraspSet
     from planning.collision import PlanningScene
-    from planning.pick import deepened, housing_depth_limit, select_and_plan
+    from planning.pick import deeper_depths, housing_depth_limit, select_and_plan
 
     config = PickConfig()  # extra_depth 2 cm, fingertips kept table_band (6 mm) above the table
     down = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]])  # approach -z, jaw along world x
@@ -132,9 +132,9 @@ def test_grasps_are_executed_deeper_when_the_deeper_gripper_is_clear():
     # Fingertips (grasp point z - depth) at 4 cm, 1.5 cm and 4 mm above the table, and a sideways approach.
     grasps = GraspSet(np.stack([down, down, down, side]), [[0.5, 0, 0.05], [0.5, 0, 0.025], [0.5, 0, 0.014],
                                                           [0.5, 0, 0.05]], [0.04] * 4, [0.01] * 4, frame="W")
-    np.testing.assert_allclose(deepened(grasps, config).depth, [0.03, 0.01 + 0.009, 0.01, 0.03], atol=1e-12)
+    np.testing.assert_allclose(deeper_depths(grasps, config), [0.03, 0.01 + 0.009, 0.01, 0.03], atol=1e-12)
     np.testing.assert_allclose(grasps.depth, 0.01)  # the detected set is left as it was
-    assert np.all(deepened(grasps, PickConfig(extra_depth=0.0)).depth == grasps.depth)
+    assert np.all(deeper_depths(grasps, PickConfig(extra_depth=0.0)) == grasps.depth)
 
     scenario = load_scenario("empty")
     scene = PlanningScene.build(scenario, np.zeros((0, 3)), 0.02)
