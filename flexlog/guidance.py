@@ -17,13 +17,17 @@ Modes:
   suppressed (the angle test of HGGD's suppression does not apply: our heatmap has no angle); the best k
   (or max_centres) with depth are kept, best first. With an `allowed` mask, only allowed pixels with depth
   compete.
-- Click(pixels, radius_px, per_click): for each click, the target is the disc of radius_px around it intersected
-  with the depth-continuous segment under it: pixels inside the disc connected (4-neighbours) to the click through
-  steps in depth below max(5 mm, 1 % of the click's depth) - a flood fill inside the disc, so it stops at object
-  boundaries with a depth jump. The first centre of a click is the click itself when it has depth (else the
-  nearest valid pixel of the disc, which then seeds the segment); the other per_click - 1 are drawn (seeded) from
-  the segment and spread by a farthest-point pass in pixel space. Clicks are interleaved (first centres of all
-  clicks, then second ones, ...), so `max_centres` trims every click evenly.
+- Click(pixels, radius_px, per_click, colour_step): for each click, the target is the disc of radius_px around it
+  intersected with the segment under it: pixels inside the disc connected (4-neighbours) to the click through steps
+  in depth below max(5 mm, 1 % of the click's depth) and, with an RGB image, steps in colour below colour_step
+  (CIELAB a* and b*, each; None: depth only), leaving out the support plane (the dominant plane of the depth image,
+  the table: pixels within 6 mm of it) unless the click lies on it (a click on the table, or on a large flat face
+  that is the dominant plane, keeps it). A flood fill inside the disc, so it stops at object boundaries with a
+  depth jump or a change of colour, and does not run down a rounded side and over the table into a neighbour. The
+  first centre of a click is the click itself when it has depth (else the nearest valid pixel of the disc, which
+  then stands for the click and seeds the segment); the other per_click - 1 are drawn (seeded) from the segment
+  and spread by a farthest-point pass in pixel space. Clicks are interleaved (first centres of all clicks, then
+  second ones, ...), so `max_centres` trims every click evenly.
 - Box(box) (u0, v0, u1, v1), half-open: u0 <= u < u1, v0 <= v < v1; clipped to the image. Mask(mask) (H, W).
   Both sample a pixel grid over the target pixels with valid depth, with the smallest step that yields at most
   max_centres (default 48) centres, row-major.
@@ -41,6 +45,7 @@ import numpy as np
 
 from flexlog import compiled
 from flexlog.geometry import DepthError, Intrinsics, backproject, check_depth, valid_depth_mask
+from flexlog.pointops import fit_support_plane
 
 DEFAULT_TARGET_CENTRES = 48  # centres for box / mask guidance when max_centres is not given
 HEATMAP_BLUR_SIGMA_PX = 2.0
@@ -48,6 +53,11 @@ HEATMAP_SUPPRESS_PX = 8.0
 CLICK_DEPTH_STEP_MIN = 0.005  # m: largest depth step between neighbouring pixels of one click segment ...
 CLICK_DEPTH_STEP_REL = 0.01  # ... or this fraction of the click's depth, whichever is larger
 CLICK_POOL = 256  # segment pixels drawn per click before the pixel-space farthest-point pass
+# A click segment leaves out pixels this close to the support plane (m), the detector's RANSAC inlier distance: a
+# depth flood fill otherwise runs down a rounded object's side onto the table and over it into a neighbour. The
+# plane is fitted to every CLICK_PLANE_STRIDE-th pixel in both directions.
+CLICK_PLANE_MARGIN = 0.006
+CLICK_PLANE_STRIDE = 4
 
 
 class GuidanceError(ValueError):
@@ -95,6 +105,12 @@ class Click:
     # 16 centres per click: on 5 cluttered scenes of 8 novel objects, a click on each visible object's deepest pixel
     # left 3 of 40 objects without a grasp at 8 centres and none at 16 (and gave more grasps to choose from).
     per_click: int = 16
+    # CIELAB a* / b* step between neighbours that ends the segment, when an RGB image comes with the depth (None:
+    # depth only). Chroma, not lightness: shading changes lightness across one object. On the first views of the 18
+    # novel-object trial scenes, a click on each visible object's graspable pixel (145 clicks): the segment of
+    # depth alone ran into another object in 48 clicks, also without the table in 41; with colour steps of 8, in
+    # 1 (4 pixels), keeping 95 % of the target pixels of the segment without the table (at 14: 7 clicks).
+    colour_step: float | None = 8.0
 
     def __post_init__(self):
         try:
@@ -108,6 +124,15 @@ class Click:
         object.__setattr__(self, "pixels", tuple((int(round(u)), int(round(v))) for u, v in pixels))
         object.__setattr__(self, "radius_px", _positive_int(self.radius_px, "Click.radius_px"))
         object.__setattr__(self, "per_click", _positive_int(self.per_click, "Click.per_click"))
+        if self.colour_step is not None:
+            try:
+                ok = not isinstance(self.colour_step, bool | str) and float(self.colour_step) > 0 \
+                    and np.isfinite(float(self.colour_step))
+            except (TypeError, ValueError):
+                ok = False
+            if not ok:
+                raise GuidanceError(f"Click.colour_step must be a number > 0 or None, got {self.colour_step!r}")
+            object.__setattr__(self, "colour_step", float(self.colour_step))
 
 
 @dataclass(frozen=True)
@@ -207,7 +232,7 @@ def select_centres(request: GuidanceRequest, depth: np.ndarray, intrinsics: Intr
     if isinstance(request, Heatmap):
         return _heatmap(request, depth, usable, intrinsics, heatmap_model, max_centres, rgb, allowed is not None)
     if isinstance(request, Click):
-        return _click(request, depth, valid, intrinsics, max_centres, seed)
+        return _click(request, depth, valid, intrinsics, max_centres, seed, rgb)
     if isinstance(request, Box):
         W, H = intrinsics.width, intrinsics.height
         u0, v0, u1, v1 = request.box
@@ -345,8 +370,34 @@ def _heatmap(request: Heatmap, depth, valid, intrinsics: Intrinsics, model, max_
     return Centres(points, np.column_stack([u[a], v[a]]).astype(np.int64), heatmap=heatmap)
 
 
-def _click_segment(depth, valid, u: int, v: int, r: int):
-    """(target window mask, window origin (u0, v0), seed (u, v)) for one click, or None without valid depth."""
+def _support_mask(depth, valid, intrinsics: Intrinsics, seed: int):
+    """A function `on_plane(v0, v1, u0, u1)` giving the (v1 - v0, u1 - u0) bool mask of the window's pixels within
+    CLICK_PLANE_MARGIN of the support plane (the RANSAC plane of `pointops.fit_support_plane`, seeded), or None
+    when the image has no dominant plane."""
+    s = CLICK_PLANE_STRIDE
+    sub = valid[::s, ::s]
+    vs, us = np.nonzero(sub)
+    vs, us = vs * s, us * s
+    points = backproject(us, vs, depth[vs, us].astype(np.float64), intrinsics)
+    plane = fit_support_plane(points, CLICK_PLANE_MARGIN, rng=np.random.default_rng(seed))
+    if plane is None:
+        return None
+    normal, point = plane
+
+    def on_plane(v0: int, v1: int, u0: int, u1: int) -> np.ndarray:
+        vv, uu = np.mgrid[v0:v1, u0:u1]
+        p = backproject(uu, vv, depth[v0:v1, u0:u1].astype(np.float64), intrinsics)
+        with np.errstate(invalid="ignore"):
+            return np.abs((p - point) @ normal) < CLICK_PLANE_MARGIN
+
+    return on_plane
+
+
+def _click_segment(depth, valid, u: int, v: int, r: int, on_plane=None, rgb: np.ndarray | None = None,
+                   colour_step: float | None = None):
+    """(target window mask, window origin (u0, v0), seed (u, v)) for one click, or None without valid depth.
+
+    on_plane: `_support_mask`'s function or None; rgb: (H, W, 3) uint8 (checked) or None."""
     H, W = depth.shape
     u0, v0, u1, v1 = max(u - r, 0), max(v - r, 0), min(u + r + 1, W), min(v + r + 1, H)
     vv, uu = np.mgrid[v0:v1, u0:u1]
@@ -360,25 +411,43 @@ def _click_segment(depth, valid, u: int, v: int, r: int):
         d2 = np.where(usable, (uu - u) ** 2 + (vv - v) ** 2, np.iinfo(np.int64).max)
         i = int(np.argmin(d2))
         sv, su = int(vv.flat[i]), int(uu.flat[i])
-    window = np.where(usable, depth[v0:v1, u0:u1], np.float32(-1e6)).astype(np.float32)
+    if on_plane is not None:
+        plane = on_plane(v0, v1, u0, u1)
+        if not plane[sv - v0, su - u0]:  # a click on the plane itself (the table, a large flat face) keeps it
+            usable &= ~plane
     step = max(CLICK_DEPTH_STEP_MIN, CLICK_DEPTH_STEP_REL * float(depth[sv, su]))
+    # Depth in units of the step (a neighbour joins within 1), unusable pixels far below anything reachable.
+    window = np.where(usable, depth[v0:v1, u0:u1] / np.float32(step), np.float32(-1e6)).astype(np.float32)
+    tolerance: float | tuple = 1.0
+    if rgb is not None and colour_step is not None:
+        # 8-bit CIELAB: a* and b* offset by 128, unscaled.
+        chroma = cv2.cvtColor(np.ascontiguousarray(rgb[v0:v1, u0:u1]), cv2.COLOR_RGB2LAB)[:, :, 1:]
+        window = np.dstack([window, chroma.astype(np.float32) / np.float32(colour_step)]).astype(np.float32)
+        tolerance = (1.0, 1.0, 1.0)
     fill = np.zeros((window.shape[0] + 2, window.shape[1] + 2), dtype=np.uint8)
-    cv2.floodFill(window, fill, (su - u0, sv - v0), 0.0, step, step, 4 | cv2.FLOODFILL_MASK_ONLY | (1 << 8))
+    cv2.floodFill(window, fill, (su - u0, sv - v0), 0.0, tolerance, tolerance,
+                  4 | cv2.FLOODFILL_MASK_ONLY | (1 << 8))
     segment = fill[1:-1, 1:-1].astype(bool) & usable
     return segment, (u0, v0), (su, sv)
 
 
-def _click(request: Click, depth, valid, intrinsics: Intrinsics, max_centres, seed) -> Centres:
+def _click(request: Click, depth, valid, intrinsics: Intrinsics, max_centres, seed, rgb=None) -> Centres:
     W, H = intrinsics.width, intrinsics.height
     for u, v in request.pixels:
         if not (0 <= u < W and 0 <= v < H):
             raise GuidanceError(f"click pixel (u={u}, v={v}) is outside the {W} x {H} image (need 0 <= u < {W}, "
                                 f"0 <= v < {H})")
+    if rgb is not None:
+        rgb = np.asarray(rgb)
+        if rgb.shape != (H, W, 3) or rgb.dtype != np.uint8:
+            raise GuidanceError(f"rgb must be a uint8 array of the image's shape ({H}, {W}, 3), got {rgb.dtype} "
+                                f"{rgb.shape}")
+    on_plane = _support_mask(depth, valid, intrinsics, seed)
     rng = np.random.default_rng(seed)
     target = np.zeros((H, W), dtype=bool)
     per_click: list[np.ndarray] = []  # (n, 2) (u, v) per click, in rank order
     for u, v in request.pixels:
-        found = _click_segment(depth, valid, u, v, request.radius_px)
+        found = _click_segment(depth, valid, u, v, request.radius_px, on_plane, rgb, request.colour_step)
         if found is None:
             continue
         segment, (u0, v0), (su, sv) = found

@@ -5,6 +5,8 @@ Detection runs once per distinct input (a cache entry that both outputs read), s
 constructor's seed).
 """
 
+import inspect
+
 import numpy as np
 from pydrake.common.value import AbstractValue, Value
 from pydrake.math import RigidTransform
@@ -22,13 +24,14 @@ class FlexLoGSystem(LeafSystem):
 
     `detector` is a `FlexLoG`, or any object with the same `detect(depth, intrinsics, guidance, X_WC=, seed=)`
     method (e.g. the antipodal baseline), so that every grasp source plugs into a diagram the same way; None means
-    `FlexLoG.pretrained()`, the shipped weights.
+    `FlexLoG.pretrained()`, the shipped weights. A detector whose `detect` takes `rgb=` gets the RGB image when
+    the port is connected.
 
     @system{FlexLoGSystem,
       @input_port{depth_image} (ImageDepth32F, metres; 0/NaN/inf = no return),
       @input_port{X_WC} (abstract RigidTransform: camera optical frame in the world),
       @input_port{guidance} (abstract guidance request; Uniform() when unconnected),
-      @input_port{rgb_image} (optional ImageRgba8U, passed to an RGB-D heatmap network),
+      @input_port{rgb_image} (optional ImageRgba8U: for an RGB-D heatmap network and a click's colour edges),
       @output_port{grasps_W} (abstract GraspSet, world frame, ranked by score),
       @output_port{grasp_heatmap} (ImageDepth32F holding scores in [0, 1]: for uniform/heatmap guidance the best
         local score per region spliced into the image, else zeros),
@@ -39,6 +42,7 @@ class FlexLoGSystem(LeafSystem):
     def __init__(self, detector, intrinsics: Intrinsics, seed: int = 0):
         super().__init__()
         self._detector = detector if detector is not None else FlexLoG.pretrained()
+        self._takes_rgb = "rgb" in inspect.signature(self._detector.detect).parameters
         self._intrinsics = intrinsics
         self._seed = seed
         w, h = intrinsics.width, intrinsics.height
@@ -63,7 +67,7 @@ class FlexLoGSystem(LeafSystem):
         guidance: GuidanceRequest = (self._guidance_port.Eval(context) if self._guidance_port.HasValue(context)
                                      else Uniform())
         kwargs = {}
-        if isinstance(self._detector, FlexLoG) and self._rgb_port.HasValue(context):
+        if self._takes_rgb and self._rgb_port.HasValue(context):
             kwargs["rgb"] = np.array(self._rgb_port.Eval(context).data, copy=False)[:, :, :3]
         grasps = self._detector.detect(depth, self._intrinsics, guidance, X_WC=X_WC, seed=self._seed, **kwargs)
         last = getattr(self._detector, "last", None)

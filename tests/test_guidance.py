@@ -128,6 +128,68 @@ def test_click_without_depth_under_it_starts_at_the_nearest_valid_pixel():
     assert len(empty) == 0 and "no valid depth within 24 px" in empty.reason
 
 
+def _two_boxes_of_one_height():
+    """Boxes A (u 300-349) and B (u 350-399), v 200-279, both with their top at BOX_TOP and touching; A red, B blue,
+    on a brown table."""
+    depth = _scene()
+    rgb = np.empty((480, 848, 3), dtype=np.uint8)
+    rgb[:] = (145, 125, 101)
+    rgb[200:280, 300:350] = (200, 40, 40)
+    rgb[200:280, 350:400] = (40, 60, 200)
+    return depth, rgb
+
+
+def _disc(u, v, r=24):
+    vv, uu = np.mgrid[0:480, 0:848]
+    return (uu - u) ** 2 + (vv - v) ** 2 <= r * r
+
+
+def test_click_segment_stops_at_a_colour_edge_between_touching_objects_of_one_depth():
+    depth, rgb = _two_boxes_of_one_height()
+    in_a = np.zeros((480, 848), dtype=bool)
+    in_a[200:280, 300:350] = True
+    disc = _disc(340, 240)
+    coloured = select_centres(Click(((340, 240),)), depth, INTR, rgb=rgb)
+    np.testing.assert_array_equal(coloured.target_mask, disc & in_a)  # all of A in the disc, nothing of B
+    assert np.all(in_a[coloured.pixels[:, 1], coloured.pixels[:, 0]]) and len(coloured) == 16
+    # Depth alone (no image, or colour_step None) cannot tell the two apart.
+    in_boxes = np.zeros((480, 848), dtype=bool)
+    in_boxes[200:280, 300:400] = True
+    for kwargs, request in (({}, Click(((340, 240),))), ({"rgb": rgb}, Click(((340, 240),), colour_step=None))):
+        np.testing.assert_array_equal(select_centres(request, depth, INTR, **kwargs).target_mask, disc & in_boxes)
+    # Shading (lightness) across one object is no edge: A darkened smoothly to 45 % across its width and with a
+    # sharp step to 80 % (a shaded face) stays one segment.
+    shaded = rgb.copy()
+    factor = np.linspace(0.45, 1.0, 50)[None, :, None] * np.where(np.arange(80) < 40, 1.0, 0.8)[:, None, None]
+    shaded[200:280, 300:350] = np.round(np.array([200, 40, 40]) * factor).astype(np.uint8)
+    np.testing.assert_array_equal(select_centres(Click(((340, 240),)), depth, INTR, rgb=shaded).target_mask,
+                                  disc & in_a)
+
+
+def test_click_segment_does_not_run_over_the_table_into_a_neighbour():
+    """Two smooth 3 cm bumps 5 cm apart whose skirts meet the table: every depth step between them is small, so a
+    depth flood fill runs down the clicked one and over the table into the other; the support plane stops it."""
+    vv, uu = np.mgrid[0:480, 0:848]
+    x, y = (uu - INTR.cx) * TABLE / INTR.fx, (vv - INTR.cy) * TABLE / INTR.fy
+    heights = [0.03 * np.exp(-((x - cx) ** 2 + y**2) / (2 * 0.01**2)) for cx in (-0.025, 0.025)]
+    depth = (TABLE - heights[0] - heights[1]).astype(np.float32)
+    first, second = heights[0] > 0.006, heights[1] > 0.006
+    u, v = int(round(INTR.cx - 0.025 * INTR.fx / TABLE)), int(round(INTR.cy))
+    from flexlog.guidance import _click_segment
+
+    segment, (u0, v0), _ = _click_segment(depth, np.isfinite(depth), u, v, 24)  # depth alone, the plane kept
+    depth_only = np.zeros((480, 848), dtype=bool)
+    depth_only[v0:v0 + segment.shape[0], u0:u0 + segment.shape[1]] = segment
+    assert (depth_only & second).sum() > 50, (depth_only & second).sum()
+    centres = select_centres(Click(((u, v),)), depth, INTR)
+    mask = centres.target_mask
+    assert not (mask & (x > 0)).any() and not (mask & (heights[0] < 0.005)).any()  # bump 1's, off the table
+    assert mask.sum() > 0.9 * (first & _disc(u, v)).sum()
+    # A click on the table itself keeps the table (nothing else is there).
+    on_table = select_centres(Click(((700, 100),)), depth, INTR)
+    np.testing.assert_array_equal(on_table.target_mask, _disc(700, 100))
+
+
 def test_click_outside_the_image_raises_naming_the_pixel():
     depth = _scene()
     with pytest.raises(GuidanceError, match=r"\(u=900, v=10\).*848 x 480"):
@@ -138,6 +200,11 @@ def test_click_outside_the_image_raises_naming_the_pixel():
         Click(())
     with pytest.raises(GuidanceError, match="per_click"):
         Click(((1, 1),), per_click=0)
+    for bad in (0, -3.0, float("nan"), "8", True):
+        with pytest.raises(GuidanceError, match="colour_step"):
+            Click(((1, 1),), colour_step=bad)
+    with pytest.raises(GuidanceError, match=r"rgb must be a uint8 array.*\(480, 848, 3\)"):
+        select_centres(Click(((100, 100),)), depth, INTR, rgb=np.zeros((480, 848, 3), dtype=np.float32))
 
 
 # ---------------------------------------------------------------------------------------------------- box, mask

@@ -7,7 +7,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantValueSource
-from pydrake.systems.sensors import ImageDepth32F
+from pydrake.systems.sensors import ImageDepth32F, ImageRgba8U
 from rendered import rendered_view
 
 from flexlog.detector import FlexLoG
@@ -76,3 +76,40 @@ def test_wired_to_the_station_camera(detector):
     # Grasps lie on what the camera sees of the table (1.4 x 1.6 m top at z = 0), not behind the camera.
     x, y, z = grasps.t.T
     assert np.all((x > -0.4) & (x < 1.1) & (np.abs(y) < 0.85) & (z > -0.02) & (z < 0.3))
+
+
+def test_the_rgb_image_reaches_detectors_that_take_it():
+    """A detector whose `detect` takes `rgb=` gets the connected RGB image (a click's colour edges need it); one
+    without that parameter is called without it."""
+    _, view, intrinsics = rendered_view()
+
+    class Recording:
+        def __init__(self, takes_rgb):
+            self.calls = []
+            if takes_rgb:
+                self.detect = lambda depth, k, guidance, X_WC=None, seed=0, rgb=None: self._record(rgb)
+            else:
+                self.detect = lambda depth, k, guidance, X_WC=None, seed=0: self._record("none given")
+
+        def _record(self, rgb):
+            self.calls.append(rgb)
+            return GraspSet.empty("W")
+
+    rgba = ImageRgba8U(intrinsics.width, intrinsics.height)
+    rgba.mutable_data[:, :, :3] = view.rgb
+    rgba.mutable_data[:, :, 3] = 255
+    for takes_rgb in (True, False):
+        detector = Recording(takes_rgb)
+        system = FlexLoGSystem(detector, intrinsics)
+        context = system.CreateDefaultContext()
+        image = ImageDepth32F(intrinsics.width, intrinsics.height)
+        image.mutable_data[:, :, 0] = view.depth
+        system.GetInputPort("depth_image").FixValue(context, image)
+        system.GetInputPort("X_WC").FixValue(context, RigidTransform(view.X_WC))
+        system.GetInputPort("rgb_image").FixValue(context, rgba)
+        system.GetOutputPort("grasps_W").Eval(context)
+        assert len(detector.calls) == 1
+        if takes_rgb:
+            np.testing.assert_array_equal(detector.calls[0], view.rgb)
+        else:
+            assert detector.calls[0] == "none given"

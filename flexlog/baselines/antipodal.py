@@ -198,13 +198,15 @@ class AntipodalDetector:
         self.last_reason = ""
 
     def detect(self, depth: np.ndarray, intrinsics: Intrinsics, guidance: GuidanceRequest | None = None,
-               X_WC: np.ndarray | None = None, seed: int = 0, max_grasps: int = 100) -> GraspSet:
+               X_WC: np.ndarray | None = None, seed: int = 0, max_grasps: int = 100,
+               rgb: np.ndarray | None = None) -> GraspSet:
         """Grasps ranked by descending score, in the camera frame, or the world frame when `X_WC` (4x4, the camera
         pose in the world) is given.
 
         depth: (H, W) float32 metres (0 / NaN / inf = no return), matching `intrinsics`. guidance: Uniform() by
         default; Heatmap behaves like Uniform here; Click / Box / Mask (target-oriented) restrict seeds and results
-        to the request's target mask. Raises DepthError for an unusable image; guidance errors pass through.
+        to the request's target mask (a click's segment also follows colour edges when `rgb`, (H, W, 3) uint8, is
+        given, as FlexLoG's). Raises DepthError for an unusable image; guidance errors pass through.
         """
         cfg = self.config
         timings: dict[str, float] = {}
@@ -228,7 +230,7 @@ class AntipodalDetector:
         valid = valid_depth_mask(depth)
         if not valid.any():
             raise DepthError("depth image has no valid pixel (all 0, NaN or inf)")
-        target_mask, target_reason = self._target_mask(guidance, depth, intrinsics, seed)
+        target_mask, target_reason = self._target_mask(guidance, depth, intrinsics, seed, rgb)
         lap("guidance")
 
         def finish(grasps: GraspSet, reason: str = "") -> GraspSet:
@@ -312,12 +314,12 @@ class AntipodalDetector:
         return ~check.collides & ~check.empty
 
     @staticmethod
-    def _target_mask(guidance, depth, intrinsics, seed) -> tuple[np.ndarray | None, str]:
+    def _target_mask(guidance, depth, intrinsics, seed, rgb=None) -> tuple[np.ndarray | None, str]:
         """(H, W) bool target of a target-oriented request (None for Uniform / Heatmap: the whole image) and the
         guidance's reason when it found no target."""
         if guidance is None or isinstance(guidance, Uniform | Heatmap):
             return None, ""
-        centres = select_centres(guidance, depth, intrinsics, heatmap_model=None, seed=seed)
+        centres = select_centres(guidance, depth, intrinsics, heatmap_model=None, seed=seed, rgb=rgb)
         if centres.target_mask is None:
             return None, centres.reason
         return np.asarray(centres.target_mask, dtype=bool).reshape(intrinsics.shape), centres.reason
