@@ -109,7 +109,9 @@ class Click:
     # depth only). Chroma, not lightness: shading changes lightness across one object. On the first views of the 18
     # novel-object trial scenes, a click on each visible object's graspable pixel (145 clicks): the segment of
     # depth alone ran into another object in 48 clicks, also without the table in 41; with colour steps of 8, in
-    # 1 (4 pixels), keeping 95 % of the target pixels of the segment without the table (at 14: 7 clicks).
+    # 1 (4 pixels), keeping 95 % of the target pixels of the segment without the table (at 14: 7 clicks). With
+    # Gaussian noise of 4 levels added to each RGB channel (the simulated camera's colour has none), in 0,
+    # keeping 98 % of the noise-free target pixels.
     colour_step: float | None = 8.0
 
     def __post_init__(self):
