@@ -372,34 +372,22 @@ def _heatmap(request: Heatmap, depth, valid, intrinsics: Intrinsics, model, max_
     return Centres(points, np.column_stack([u[a], v[a]]).astype(np.int64), heatmap=heatmap)
 
 
-def _support_mask(depth, valid, intrinsics: Intrinsics, seed: int):
-    """A function `on_plane(v0, v1, u0, u1)` giving the (v1 - v0, u1 - u0) bool mask of the window's pixels within
-    CLICK_PLANE_MARGIN of the support plane (the RANSAC plane of `pointops.fit_support_plane`, seeded), or None
-    when the image has no dominant plane."""
+def _support_plane(depth, valid, intrinsics: Intrinsics, seed: int):
+    """(unit normal, point) of the support plane in the camera frame (`pointops.fit_support_plane`, seeded, on every
+    CLICK_PLANE_STRIDE-th pixel each way), or None when the image has no dominant plane."""
     s = CLICK_PLANE_STRIDE
-    sub = valid[::s, ::s]
-    vs, us = np.nonzero(sub)
+    vs, us = np.nonzero(valid[::s, ::s])
     vs, us = vs * s, us * s
     points = backproject(us, vs, depth[vs, us].astype(np.float64), intrinsics)
-    plane = fit_support_plane(points, CLICK_PLANE_MARGIN, rng=np.random.default_rng(seed))
-    if plane is None:
-        return None
-    normal, point = plane
-
-    def on_plane(v0: int, v1: int, u0: int, u1: int) -> np.ndarray:
-        vv, uu = np.mgrid[v0:v1, u0:u1]
-        p = backproject(uu, vv, depth[v0:v1, u0:u1].astype(np.float64), intrinsics)
-        with np.errstate(invalid="ignore"):
-            return np.abs((p - point) @ normal) < CLICK_PLANE_MARGIN
-
-    return on_plane
+    return fit_support_plane(points, CLICK_PLANE_MARGIN, rng=np.random.default_rng(seed))
 
 
-def _click_segment(depth, valid, u: int, v: int, r: int, on_plane=None, rgb: np.ndarray | None = None,
-                   colour_step: float | None = None):
+def _click_segment(depth, valid, u: int, v: int, r: int, intrinsics: Intrinsics | None = None, plane=None,
+                   rgb: np.ndarray | None = None, colour_step: float | None = None):
     """(target window mask, window origin (u0, v0), seed (u, v)) for one click, or None without valid depth.
 
-    on_plane: `_support_mask`'s function or None; rgb: (H, W, 3) uint8 (checked) or None."""
+    plane: `_support_plane`'s (normal, point) or None (then intrinsics may be None); rgb: (H, W, 3) uint8
+    (checked) or None."""
     H, W = depth.shape
     u0, v0, u1, v1 = max(u - r, 0), max(v - r, 0), min(u + r + 1, W), min(v + r + 1, H)
     vv, uu = np.mgrid[v0:v1, u0:u1]
@@ -413,10 +401,13 @@ def _click_segment(depth, valid, u: int, v: int, r: int, on_plane=None, rgb: np.
         d2 = np.where(usable, (uu - u) ** 2 + (vv - v) ** 2, np.iinfo(np.int64).max)
         i = int(np.argmin(d2))
         sv, su = int(vv.flat[i]), int(uu.flat[i])
-    if on_plane is not None:
-        plane = on_plane(v0, v1, u0, u1)
-        if not plane[sv - v0, su - u0]:  # a click on the plane itself (the table, a large flat face) keeps it
-            usable &= ~plane
+    if plane is not None:
+        normal, point = plane
+        p = backproject(uu, vv, depth[v0:v1, u0:u1].astype(np.float64), intrinsics)
+        with np.errstate(invalid="ignore"):  # no-return pixels: never on the plane, and not usable anyway
+            on_plane = np.abs((p - point) @ normal) < CLICK_PLANE_MARGIN
+        if not on_plane[sv - v0, su - u0]:  # a click on the plane itself (the table, a large flat face) keeps it
+            usable &= ~on_plane
     step = max(CLICK_DEPTH_STEP_MIN, CLICK_DEPTH_STEP_REL * float(depth[sv, su]))
     # Depth in units of the step (a neighbour joins within 1), unusable pixels far below anything reachable.
     window = np.where(usable, depth[v0:v1, u0:u1] / np.float32(step), np.float32(-1e6)).astype(np.float32)
@@ -444,12 +435,13 @@ def _click(request: Click, depth, valid, intrinsics: Intrinsics, max_centres, se
         if rgb.shape != (H, W, 3) or rgb.dtype != np.uint8:
             raise GuidanceError(f"rgb must be a uint8 array of the image's shape ({H}, {W}, 3), got {rgb.dtype} "
                                 f"{rgb.shape}")
-    on_plane = _support_mask(depth, valid, intrinsics, seed)
+    plane = _support_plane(depth, valid, intrinsics, seed)
     rng = np.random.default_rng(seed)
     target = np.zeros((H, W), dtype=bool)
     per_click: list[np.ndarray] = []  # (n, 2) (u, v) per click, in rank order
     for u, v in request.pixels:
-        found = _click_segment(depth, valid, u, v, request.radius_px, on_plane, rgb, request.colour_step)
+        found = _click_segment(depth, valid, u, v, request.radius_px, intrinsics, plane, rgb,
+                               request.colour_step)
         if found is None:
             continue
         segment, (u0, v0), (su, sv) = found
