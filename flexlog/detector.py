@@ -157,6 +157,13 @@ class FlexLoG:
 
         depth = check_depth(depth, intrinsics)
         points_C, pixels = depth_to_points(depth, intrinsics)
+        sparse = points_C[_stride_mask(pixels, cfg.collision_stride)]
+        plane = None
+        if cfg.support_plane:
+            # The plane from every 32nd point of the sparse cloud (a table holds tens of thousands of them): 1.4-2.0
+            # ms instead of 5-6.7 for every 8th, and the same plane within 0.02 deg and 0.05 mm on 4 scenes. The
+            # collision filter and a click's segment both use it.
+            plane = fit_support_plane(sparse[::32], cfg.plane_threshold, rng=np.random.default_rng(seed))
         lap("cloud")
         max_centres = None if isinstance(guidance, Uniform) else cfg.max_regions
         allowed = None
@@ -164,7 +171,7 @@ class FlexLoG:
             allowed = valid_depth_mask(depth)  # depth_to_points lists these pixels in row-major order
             allowed[allowed] = _in_workspace(points_C, X_WC, cfg.workspace)  # (a mask write: 5x the scatter's speed)
         centres = select_centres(guidance, depth, intrinsics, heatmap_model=self.heatmap_model,
-                                 max_centres=max_centres, seed=seed, rgb=rgb, allowed=allowed)
+                                 max_centres=max_centres, seed=seed, rgb=rgb, allowed=allowed, plane=plane)
         if cfg.workspace and X_WC is not None and len(centres.points_C):
             inside = np.flatnonzero(_in_workspace(centres.points_C, X_WC, cfg.workspace))
             centres = dataclasses.replace(centres, points_C=centres.points_C[inside], pixels=centres.pixels[inside])
@@ -213,7 +220,7 @@ class FlexLoG:
         if len(grasps) > cfg.max_candidates:
             grasps = grasps.take(np.argsort(-grasps.score, kind="stable")[:cfg.max_candidates])
         if cfg.collision_filter and len(grasps):
-            grasps, check_seconds = self._collision_free_nms(grasps, points_C, pixels, seed)
+            grasps, check_seconds = self._collision_free_nms(grasps, sparse, plane)
             if len(grasps) == 0 and not self.last.reason:
                 self.last.reason = "every predicted grasp collides with the observed points or holds nothing"
             lap("nms")
@@ -232,32 +239,22 @@ class FlexLoG:
             grasps = grasps.transformed(np.asarray(X_WC, dtype=np.float64), "W")
         return grasps
 
-    def _collision_free_nms(self, grasps: GraspSet, points_C: np.ndarray, pixels: np.ndarray,
-                            seed: int) -> tuple[GraspSet, float]:
-        """NMS over the grasps that clear the support plane and the observed points and hold something, the best
-        `max_grasps`; the point check runs lazily in score order (`nms_checked`), `check_block` grasps at a time.
-        Returns the grasps and the seconds spent checking."""
+    def _collision_free_nms(self, grasps: GraspSet, sparse: np.ndarray, plane) -> tuple[GraspSet, float]:
+        """NMS over the grasps that clear the support plane (`plane`, (normal, point) or None) and the observed
+        points (`sparse`, the cloud at `collision_stride`) and hold something, the best `max_grasps`; the point
+        check runs lazily in score order (`nms_checked`), `check_block` grasps at a time. Returns the grasps and
+        the seconds spent checking."""
         cfg = self.config
         tic = time.perf_counter()
-        s = cfg.collision_stride
-        if s & (s - 1) == 0:  # a power of two: a bit test (4x faster than %)
-            stride = ((pixels[:, 0] | pixels[:, 1]) & (s - 1)) == 0
-        else:
-            stride = (pixels[:, 0] % s == 0) & (pixels[:, 1] % s == 0)
-        sparse = points_C[stride]
         # Only points that some gripper can reach: the box around the grasp centres grown by the gripper's
         # extent (an exact superset, and most of the cloud is table far from the grasps).
         reach = _gripper_reach(self.gripper, grasps)
         lo, hi = grasps.t.min(axis=0) - reach, grasps.t.max(axis=0) + reach
         near = sparse[np.all((sparse >= lo) & (sparse <= hi), axis=1)]
-        if cfg.support_plane:
-            # The plane from every 32nd point of the sparse cloud (a table holds tens of thousands of them): 1.4-2.0
-            # ms instead of 5-6.7 for every 8th, and the same plane within 0.02 deg and 0.05 mm on 4 scenes.
-            plane = fit_support_plane(sparse[::32], cfg.plane_threshold, rng=np.random.default_rng(seed))
-            if plane is not None:
-                normal, point = plane
-                grasps = grasps.take(np.nonzero(~collides_with_plane(grasps, point, normal, self.gripper))[0])
-                near = near[np.abs((near - point) @ normal) >= cfg.plane_threshold]
+        if plane is not None:
+            normal, point = plane
+            grasps = grasps.take(np.nonzero(~collides_with_plane(grasps, point, normal, self.gripper))[0])
+            near = near[np.abs((near - point) @ normal) >= cfg.plane_threshold]
         free = np.zeros(len(grasps), dtype=bool)
         checked = np.zeros(len(grasps), dtype=bool)
         checker = PointChecker(near, self.gripper)
@@ -278,6 +275,13 @@ class FlexLoG:
 
         kept = nms_checked(grasps, cfg.nms_distance, np.deg2rad(cfg.nms_angle_deg), cfg.max_grasps, keep)
         return kept, seconds
+
+
+def _stride_mask(pixels: np.ndarray, s: int) -> np.ndarray:
+    """(N,) bool: the points whose pixel's row and column are multiples of s."""
+    if s & (s - 1) == 0:  # a power of two: a bit test (4x faster than %)
+        return ((pixels[:, 0] | pixels[:, 1]) & (s - 1)) == 0
+    return (pixels[:, 0] % s == 0) & (pixels[:, 1] % s == 0)
 
 
 def _in_workspace(points_C: np.ndarray, X_WC: np.ndarray, box: list[float]) -> np.ndarray:

@@ -205,7 +205,7 @@ MASKABLE = (Heatmap, Box, Mask)
 
 def select_centres(request: GuidanceRequest, depth: np.ndarray, intrinsics: Intrinsics, heatmap_model=None,
                    max_centres: int | None = None, seed: int = 0, *, rgb: np.ndarray | None = None,
-                   allowed: np.ndarray | None = None) -> Centres:
+                   allowed: np.ndarray | None = None, plane=None) -> Centres:
     """Region centres for a guidance request (see the module docstring for each mode).
 
     depth: (H, W) float32 metres; heatmap_model: for Heatmap requests, a `heatmap_net.HeatmapNet` or any callable
@@ -214,7 +214,9 @@ def select_centres(request: GuidanceRequest, depth: np.ndarray, intrinsics: Intr
     (H, W, 3) uint8 image for an RGB-D heatmap network; allowed: optional (H, W) bool, the pixels a centre may
     come from (the detector passes those whose point lies inside its workspace). Heatmap peaks and Box / Mask
     samples are chosen among them, so that their budget of centres is not spent elsewhere (on objects already in
-    the drop bin, say); Uniform and Click ignore it.
+    the drop bin, say); Uniform and Click ignore it. plane: the support plane as (unit normal, point) in the camera
+    frame, when the caller has fitted it already (the detector does, for its collision filter); a Click then uses
+    it instead of fitting its own, and None means the Click fits one (`pointops.fit_support_plane`).
     """
     depth = check_depth(depth, intrinsics)
     valid = valid_depth_mask(depth)
@@ -234,7 +236,7 @@ def select_centres(request: GuidanceRequest, depth: np.ndarray, intrinsics: Intr
     if isinstance(request, Heatmap):
         return _heatmap(request, depth, usable, intrinsics, heatmap_model, max_centres, rgb, allowed is not None)
     if isinstance(request, Click):
-        return _click(request, depth, valid, intrinsics, max_centres, seed, rgb)
+        return _click(request, depth, valid, intrinsics, max_centres, seed, rgb, _checked_plane(plane))
     if isinstance(request, Box):
         W, H = intrinsics.width, intrinsics.height
         u0, v0, u1, v1 = request.box
@@ -424,7 +426,24 @@ def _click_segment(depth, valid, u: int, v: int, r: int, intrinsics: Intrinsics 
     return segment, (u0, v0), (su, sv)
 
 
-def _click(request: Click, depth, valid, intrinsics: Intrinsics, max_centres, seed, rgb=None) -> Centres:
+def _checked_plane(plane):
+    """`plane` as (unit normal, point) float64 arrays, or None; GuidanceError when it is neither."""
+    if plane is None:
+        return None
+    try:
+        normal, point = (np.asarray(a, dtype=np.float64) for a in plane)
+    except (TypeError, ValueError) as e:
+        raise GuidanceError(f"plane must be a (normal, point) pair of 3-vectors, got {plane!r}") from e
+    if normal.shape != (3,) or point.shape != (3,) or not (np.all(np.isfinite(normal)) and np.all(np.isfinite(point))):
+        raise GuidanceError(f"plane must be a (normal, point) pair of finite 3-vectors, got {plane!r}")
+    length = np.linalg.norm(normal)
+    if not abs(length - 1.0) < 1e-6:
+        raise GuidanceError(f"plane's normal must be a unit vector, got length {length:.6g}")
+    return normal, point
+
+
+def _click(request: Click, depth, valid, intrinsics: Intrinsics, max_centres, seed, rgb=None,
+           plane=None) -> Centres:
     W, H = intrinsics.width, intrinsics.height
     for u, v in request.pixels:
         if not (0 <= u < W and 0 <= v < H):
@@ -435,7 +454,8 @@ def _click(request: Click, depth, valid, intrinsics: Intrinsics, max_centres, se
         if rgb.shape != (H, W, 3) or rgb.dtype != np.uint8:
             raise GuidanceError(f"rgb must be a uint8 array of the image's shape ({H}, {W}, 3), got {rgb.dtype} "
                                 f"{rgb.shape}")
-    plane = _support_plane(depth, valid, intrinsics, seed)
+    if plane is None:
+        plane = _support_plane(depth, valid, intrinsics, seed)
     rng = np.random.default_rng(seed)
     target = np.zeros((H, W), dtype=bool)
     per_click: list[np.ndarray] = []  # (n, 2) (u, v) per click, in rank order

@@ -71,6 +71,39 @@ def test_box_and_click_guidance(detector):
     assert isinstance(clicked, GraspSet)
 
 
+def test_a_click_segment_uses_the_detectors_support_plane(detector, monkeypatch):
+    """The detector fits the support plane once, for its collision filter and for a click's segment: the
+    guidance's own fit is not called, and the plane it is given is the table's."""
+    import dataclasses
+
+    from flexlog import guidance
+
+    _, view, intrinsics = rendered_view()
+    target = view.visible_objects()[0]
+    v, u = np.nonzero(view.label == target.label)
+    click = Click(((int(u[len(u) // 2]), int(v[len(v) // 2])),))
+    with_plane = FlexLoG(detector.model, config=dataclasses.replace(detector.config, support_plane=True))
+    calls = []
+    fit = guidance._support_plane
+    monkeypatch.setattr(guidance, "_support_plane", lambda *a: calls.append(1) or fit(*a))
+    with_plane.detect(view.depth, intrinsics, click)
+    assert calls == []
+    without = FlexLoG(detector.model, config=detector.config)  # support_plane=False: the guidance fits its own
+    without.detect(view.depth, intrinsics, click)
+    assert calls == [1]
+    # The plane it passes is the table top (z = 0 in the world).
+    passed = []
+    from flexlog import detector as detector_module
+    select = detector_module.select_centres
+    monkeypatch.setattr(detector_module, "select_centres", lambda *a, **k: passed.append(k["plane"]) or select(*a, **k))
+    with_plane.detect(view.depth, intrinsics, click)
+    normal, point = passed[0]
+    R, p = view.X_WC[:3, :3], view.X_WC[:3, 3]
+    assert abs(abs((R @ normal)[2]) - 1.0) < 1e-3 and abs((R @ point + p)[2]) < 0.003
+    without.detect(view.depth, intrinsics, click)
+    assert passed[1] is None
+
+
 def test_bad_inputs_are_clear(detector):
     _, view, intrinsics = rendered_view()
     with pytest.raises(GuidanceError, match="outside"):

@@ -190,6 +190,27 @@ def test_click_segment_does_not_run_over_the_table_into_a_neighbour():
     np.testing.assert_array_equal(on_table.target_mask, _disc(700, 100))
 
 
+def test_a_given_support_plane_stands_for_the_fitted_one():
+    """The detector passes the plane it fitted for its collision filter: a Click then uses it (the same segment as
+    with its own fit of the same table), and a plane that misses the table keeps the table in the segment."""
+    vv, uu = np.mgrid[0:480, 0:848]
+    x, y = (uu - INTR.cx) * TABLE / INTR.fx, (vv - INTR.cy) * TABLE / INTR.fy
+    heights = [0.03 * np.exp(-((x - cx) ** 2 + y**2) / (2 * 0.01**2)) for cx in (-0.025, 0.025)]
+    depth = (TABLE - heights[0] - heights[1]).astype(np.float32)
+    u, v = int(round(INTR.cx - 0.025 * INTR.fx / TABLE)), int(round(INTR.cy))
+    own = select_centres(Click(((u, v),)), depth, INTR).target_mask
+    table = (np.array([0.0, 0.0, -1.0]), np.array([0.0, 0.0, TABLE]))  # the camera looks straight down at it
+    given = select_centres(Click(((u, v),)), depth, INTR, plane=table).target_mask
+    np.testing.assert_array_equal(given, own)
+    far = (np.array([0.0, 0.0, -1.0]), np.array([0.0, 0.0, TABLE + 0.5]))  # half a metre below the table
+    kept = select_centres(Click(((u, v),)), depth, INTR, plane=far).target_mask
+    assert kept.sum() > own.sum() + 500 and (kept & (x > 0.0)).any()  # table and the other bump, as depth alone
+    for bad, match in (((np.zeros(3), np.zeros(3)), "unit vector"), ((np.ones(2), np.zeros(3)), "3-vectors"),
+                       ((np.array([0.0, 0.0, np.nan]), np.zeros(3)), "finite"), (5, "pair")):
+        with pytest.raises(GuidanceError, match=match):
+            select_centres(Click(((u, v),)), depth, INTR, plane=bad)
+
+
 def test_click_outside_the_image_raises_naming_the_pixel():
     depth = _scene()
     with pytest.raises(GuidanceError, match=r"\(u=900, v=10\).*848 x 480"):

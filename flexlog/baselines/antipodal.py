@@ -230,8 +230,6 @@ class AntipodalDetector:
         valid = valid_depth_mask(depth)
         if not valid.any():
             raise DepthError("depth image has no valid pixel (all 0, NaN or inf)")
-        target_mask, target_reason = self._target_mask(guidance, depth, intrinsics, seed, rgb)
-        lap("guidance")
 
         def finish(grasps: GraspSet, reason: str = "") -> GraspSet:
             self.last_reason = reason
@@ -246,6 +244,10 @@ class AntipodalDetector:
         rng = np.random.default_rng(seed)
         scene = _Scene(depth, valid, intrinsics, cfg, rng)
         lap("cloud")
+        # A click's segment leaves out the table: the plane just fitted (of the smoothed voxels) stands for it.
+        target_mask, target_reason = self._target_mask(guidance, raw, intrinsics, seed, rgb,
+                                                       (scene.n, scene.p0) if scene.has_plane else None)
+        lap("guidance")
         eligible = scene.find_objects(cfg)
         if target_mask is not None:
             eligible &= scene.voxel_share(target_mask) >= 0.5
@@ -314,12 +316,12 @@ class AntipodalDetector:
         return ~check.collides & ~check.empty
 
     @staticmethod
-    def _target_mask(guidance, depth, intrinsics, seed, rgb=None) -> tuple[np.ndarray | None, str]:
+    def _target_mask(guidance, depth, intrinsics, seed, rgb=None, plane=None) -> tuple[np.ndarray | None, str]:
         """(H, W) bool target of a target-oriented request (None for Uniform / Heatmap: the whole image) and the
-        guidance's reason when it found no target."""
+        guidance's reason when it found no target; `plane`: the support plane, (normal, point), or None."""
         if guidance is None or isinstance(guidance, Uniform | Heatmap):
             return None, ""
-        centres = select_centres(guidance, depth, intrinsics, heatmap_model=None, seed=seed, rgb=rgb)
+        centres = select_centres(guidance, depth, intrinsics, heatmap_model=None, seed=seed, rgb=rgb, plane=plane)
         if centres.target_mask is None:
             return None, centres.reason
         return np.asarray(centres.target_mask, dtype=bool).reshape(intrinsics.shape), centres.reason
