@@ -97,12 +97,14 @@ def write_report(out: Path, config, records: list[dict], wall_s: float = float("
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     plots = _plots(out, table, settings, detectors)
     objects = config.mesh_dir or f"`{config.split}` objects"
+    limit = (f"{config.max_attempts} attempt(s)" if config.max_attempts > 0
+             else f"{config.attempts_factor} x objects attempts")
     lines = ["# Trials", "",
              f"{config.scenes} scene(s) per setting, {config.objects[0]}-{config.objects[1]} {objects} per scene, "
              f"seed {config.seed}, planner {config.planner}, FlexLoG guidance `{config.guidance}` "
              f"(clicks in Click-and-Grasp). A scene ends when the table is clear, when the objects left all lie "
              f"outside the robot's workspace (not cleared), after {config.max_failures_in_a_row} failures in a "
-             f"row, or after {config.attempts_factor} x objects attempts. Wall time {wall_s:.0f} s.", ""]
+             f"row, or after {limit}. Wall time {wall_s:.0f} s.", ""]
     for det in detectors:
         name = "FlexLoG" if det == "flexlog" else "Antipodal baseline"
         lines += [f"## {name}", "", "| setting | Success / Attempt | Cleared / Total | objects in bin | knocked off |",

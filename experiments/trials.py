@@ -65,9 +65,10 @@ class TrialsConfig:
     mesh_dir names a folder of the user's meshes; detectors: flexlog and / or antipodal (the baseline), each run
     on the same scenes; guidance: heatmap or uniform (scene-level guidance of flexlog in cluttered / arranged;
     click uses the clicks); log_checkpoint, heatmap_checkpoint: FlexLoG weights ("" = the shipped ones); planner:
-    an OMPL planner name; seed: base seed of every scene; max_failures_in_a_row, attempts_factor: the stopping
-    rule; max_scene_time: simulated seconds after which a scene is cut off (recorded); replay: write a Meshcat
-    replay per scene; step: simulated seconds between checks of the controller."""
+    an OMPL planner name; seed: base seed of every scene; max_failures_in_a_row, attempts_factor (or a fixed
+    max_attempts): the stopping rule; max_scene_time: simulated seconds after which a scene is cut off
+    (recorded); replay: write a Meshcat replay per scene; step: simulated seconds between checks of the
+    controller."""
 
     settings: list[str] = field(default_factory=lambda: list(SETTINGS))
     scenes: int = 6
@@ -82,6 +83,10 @@ class TrialsConfig:
     seed: int = 0
     max_failures_in_a_row: int = 3
     attempts_factor: float = 1.5
+    # A fixed attempt limit per scene instead of ceil(attempts_factor x objects) (0: the factor). 1 gives "first
+    # picks": one attempt per freshly settled scene, so that attempts are independent samples (in a full scene one
+    # different outcome changes every later attempt).
+    max_attempts: int = 0
     max_scene_time: float = 300.0
     replay: bool = True
     step: float = 0.25
@@ -104,6 +109,9 @@ class TrialsConfig:
             fail(f"objects must be [min, max] with 1 <= min <= max <= 30, got {self.objects}")
         if self.max_failures_in_a_row < 1 or not self.attempts_factor >= 1.0:
             fail("max_failures_in_a_row must be >= 1 and attempts_factor >= 1")
+        if isinstance(self.max_attempts, bool) or not isinstance(self.max_attempts, int) or self.max_attempts < 0:
+            fail(f"max_attempts must be an integer >= 0 (0: ceil(attempts_factor x objects)), got "
+                 f"{self.max_attempts!r}")
         if not self.max_scene_time > 0 or not 0 < self.step <= 2.0:
             fail("max_scene_time must be > 0 and step in (0, 2] s")
         from station.objects.library import SPLITS
@@ -176,6 +184,11 @@ def scene_jobs(config: TrialsConfig) -> list[SceneJob]:
             n = int(rng.integers(config.objects[0], config.objects[1] + 1))
             jobs.extend(SceneJob(d, setting, i, seed, n) for d in config.detectors)
     return jobs
+
+
+def attempt_limit(config: TrialsConfig, n_objects: int) -> int:
+    """The most attempts of a scene of n_objects objects: `max_attempts`, or ceil(attempts_factor x n_objects)."""
+    return config.max_attempts if config.max_attempts > 0 else math.ceil(config.attempts_factor * n_objects)
 
 
 def scenario_for(config: TrialsConfig, job: SceneJob):
@@ -306,7 +319,7 @@ def _simulate(config, job, scene_dir: Path, base: dict, records: list, emit, use
     t0 = time.perf_counter()
     scene = scene_for(scenario)
     settle_s = time.perf_counter() - t0
-    max_attempts = math.ceil(config.attempts_factor * job.n_objects)
+    max_attempts = attempt_limit(config, job.n_objects)
     pick = PickConfig(max_attempts=max_attempts, planner=PlannerConfig(planner=config.planner, seed=job.seed % 10000))
     pipeline_config = PipelineConfig(scenario=scenario, detector=job.detector, log_checkpoint=config.log_checkpoint,
                                      heatmap_checkpoint=config.heatmap_checkpoint, guidance=config.guidance,

@@ -111,6 +111,17 @@ def test_workers_give_the_serial_results(tmp_path, serial_run):
     assert _strip(trials.read_results(tmp_path / "results.jsonl")) == _strip(serial_run)
 
 
+def test_a_fixed_attempt_limit_replaces_the_factor():
+    from experiments.trials import attempt_limit
+
+    assert attempt_limit(load_config(), 7) == 11  # ceil(1.5 x 7)
+    assert attempt_limit(load_config(text="{max_attempts: 1}"), 7) == 1  # first picks
+    assert attempt_limit(load_config(text="{max_attempts: 20, attempts_factor: 2.0}"), 7) == 20
+    for bad in ("-1", "1.5", "true"):
+        with pytest.raises(TrialsConfigError, match="max_attempts"):
+            load_config(text=f"{{max_attempts: {bad}}}")
+
+
 def test_bad_configs_fail_before_any_simulation(tmp_path):
     with pytest.raises(TrialsConfigError, match="mesh folder not found"):
         load_config(mesh_dir=str(tmp_path / "missing"))
