@@ -24,7 +24,7 @@ from flexlog.decode import DecodeConfig, decode
 from flexlog.geometry import Intrinsics, check_depth, depth_to_points, project, valid_depth_mask
 from flexlog.grasp import GraspSet, nms, nms_checked
 from flexlog.gripper import GripperModel, PointChecker, collides_with_plane
-from flexlog.guidance import MASKABLE, GuidanceRequest, Heatmap, Uniform, select_centres
+from flexlog.guidance import MASKABLE, Click, GuidanceRequest, Heatmap, Uniform, select_centres
 from flexlog.heatmap_net import HeatmapNet, load_heatmap
 from flexlog.model import LocalGraspModel
 from flexlog.pointops import fit_support_plane
@@ -157,9 +157,12 @@ class FlexLoG:
 
         depth = check_depth(depth, intrinsics)
         points_C, pixels = depth_to_points(depth, intrinsics)
-        sparse = points_C[_stride_mask(pixels, cfg.collision_stride)]
+        # The collision filter's cloud and the support plane, fitted once: the collision filter and a click's
+        # segment both use it (only computed for them).
+        sparse = points_C[_stride_mask(pixels, cfg.collision_stride)] if cfg.collision_filter \
+            or (cfg.support_plane and isinstance(guidance, Click)) else None
         plane = None
-        if cfg.support_plane:
+        if cfg.support_plane and sparse is not None:
             # The plane from every 32nd point of the sparse cloud (a table holds tens of thousands of them): 1.4-2.0
             # ms instead of 5-6.7 for every 8th, and the same plane within 0.02 deg and 0.05 mm on 4 scenes (4.7 ms
             # median on the trials' 18 first views on 2026-12-21's slower machine, against 20 ms for the guidance's
