@@ -101,10 +101,13 @@ class Click:
     """Target-oriented guidance: pixels (u, v) clicked on the target; per_click centres within radius_px of each."""
 
     pixels: tuple[tuple[int, int], ...]
-    radius_px: int = 24
-    # 16 centres per click: on 5 cluttered scenes of 8 novel objects, a click on each visible object's deepest pixel
-    # left 3 of 40 objects without a grasp at 8 centres and none at 16 (and gave more grasps to choose from).
-    per_click: int = 16
+    # 48 centres within 40 px of the click (before 2026-12-22: 16 within 24). In first picks (one attempt per freshly
+    # settled scene: `experiments.trials` with max_attempts 1) of FlexLoG on Click-and-Grasp scenes of 7-9 novel
+    # objects, 2 x 60 scenes (seeds 0 and 1): the clicked object in the bin 51 + 52 times against 49 + 45. Flat
+    # objects (crosses, prisms lying on the table) whose few grasps near the click all touched the table or a
+    # neighbour got one further out. (Earlier, 5 cluttered scenes: 8 centres left 3 of 40 objects without a grasp.)
+    radius_px: int = 40
+    per_click: int = 48
     # CIELAB a* / b* step between neighbours that ends the segment, when an RGB image comes with the depth (None:
     # depth only). Chroma, not lightness: shading changes lightness across one object. On the first views of the 18
     # novel-object trial scenes, a click on each visible object's graspable pixel (145 clicks): the segment of

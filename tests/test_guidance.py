@@ -125,7 +125,7 @@ def test_click_without_depth_under_it_starts_at_the_nearest_valid_pixel():
     nothing = np.zeros_like(depth)
     nothing[0, 0] = 1.0
     empty = select_centres(Click(((400, 300),)), nothing, INTR)
-    assert len(empty) == 0 and "no valid depth within 24 px" in empty.reason
+    assert len(empty) == 0 and "no valid depth within 40 px" in empty.reason
 
 
 def _two_boxes_of_one_height():
@@ -139,7 +139,7 @@ def _two_boxes_of_one_height():
     return depth, rgb
 
 
-def _disc(u, v, r=24):
+def _disc(u, v, r=Click(((0, 0),)).radius_px):
     vv, uu = np.mgrid[0:480, 0:848]
     return (uu - u) ** 2 + (vv - v) ** 2 <= r * r
 
@@ -151,7 +151,7 @@ def test_click_segment_stops_at_a_colour_edge_between_touching_objects_of_one_de
     disc = _disc(340, 240)
     coloured = select_centres(Click(((340, 240),)), depth, INTR, rgb=rgb)
     np.testing.assert_array_equal(coloured.target_mask, disc & in_a)  # all of A in the disc, nothing of B
-    assert np.all(in_a[coloured.pixels[:, 1], coloured.pixels[:, 0]]) and len(coloured) == 16
+    assert np.all(in_a[coloured.pixels[:, 1], coloured.pixels[:, 0]]) and len(coloured) == Click(((0, 0),)).per_click
     # Depth alone (no image, or colour_step None) cannot tell the two apart.
     in_boxes = np.zeros((480, 848), dtype=bool)
     in_boxes[200:280, 300:400] = True

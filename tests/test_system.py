@@ -53,7 +53,7 @@ def test_fixed_inputs_give_world_frame_grasps_and_a_heatmap(detector):
     system.GetInputPort("depth_image").FixValue(context, invalid)
     system.GetInputPort("guidance").FixValue(context, AbstractValue.Make(Click(((10, 10),))))
     assert len(system.GetOutputPort("grasps_W").Eval(context)) == 0
-    assert system.GetOutputPort("detection_reason").Eval(context).startswith("no valid depth within 24 px")
+    assert system.GetOutputPort("detection_reason").Eval(context).startswith("no valid depth within 40 px")
 
 
 def test_wired_to_the_station_camera(detector):
