@@ -139,7 +139,10 @@ def _two_boxes_of_one_height():
     return depth, rgb
 
 
-def _disc(u, v, r=Click(((0, 0),)).radius_px):
+CLICK_DEFAULTS = Click(((0, 0),))
+
+
+def _disc(u, v, r=CLICK_DEFAULTS.radius_px):
     vv, uu = np.mgrid[0:480, 0:848]
     return (uu - u) ** 2 + (vv - v) ** 2 <= r * r
 
@@ -151,7 +154,7 @@ def test_click_segment_stops_at_a_colour_edge_between_touching_objects_of_one_de
     disc = _disc(340, 240)
     coloured = select_centres(Click(((340, 240),)), depth, INTR, rgb=rgb)
     np.testing.assert_array_equal(coloured.target_mask, disc & in_a)  # all of A in the disc, nothing of B
-    assert np.all(in_a[coloured.pixels[:, 1], coloured.pixels[:, 0]]) and len(coloured) == Click(((0, 0),)).per_click
+    assert np.all(in_a[coloured.pixels[:, 1], coloured.pixels[:, 0]]) and len(coloured) == CLICK_DEFAULTS.per_click
     # Depth alone (no image, or colour_step None) cannot tell the two apart.
     in_boxes = np.zeros((480, 848), dtype=bool)
     in_boxes[200:280, 300:400] = True
