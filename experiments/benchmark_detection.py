@@ -7,7 +7,8 @@
 
 For each object split and each held-out seed: pour `--objects` objects of that split onto the table, settle,
 render the station camera with its noise model, run every detector on the same depth image, and score the grasps
-with the GraspNet-1Billion metric on the known meshes and poses (AP, AP0.8, AP0.4). TOAP: mask guidance from the
+in the camera frame with the GraspNet-1Billion metric as graspnetAPI computes it, on the known meshes and poses
+(AP, AP0.8, AP0.4), and beside it the physical AP (exact ray casts, `flexlog.evaluation.evaluate_physical`). TOAP: mask guidance from the
 label image on one visible object per scene (chosen by the seed). Reports detections per second and the per-stage
 split. Scenes use seeds `--seed_offset + i`, kept apart from the seeds training data uses (`python -m flexlog.data`
 derives 31-bit scene seeds from its base seed; `check_held_out` verifies none of them is a benchmark seed). Without
@@ -29,14 +30,14 @@ import torch
 from experiments.pipeline import station_workspace, torch_threads
 from flexlog.baselines.antipodal import AntipodalDetector
 from flexlog.detector import SHIPPED_HEATMAP, SHIPPED_LOG, FlexLoG
-from flexlog.evaluation import SceneObjects, evaluate_scene, scene_point_cloud, summarize, toap
+from flexlog.evaluation import SceneObjects, evaluate_physical, evaluate_scene, scene_point_cloud, summarize, toap
 from flexlog.geometry import Intrinsics
 from flexlog.guidance import Heatmap, Mask, Uniform
 from station.render import RenderedView, render_scene
 from station.scenario import load_scenario
 from station.scene import scene_for
 
-SPLITS = ("seen", "similar", "novel")
+SPLITS = ("seen", "similar", "novel", "ycb")
 
 
 @dataclass
@@ -52,6 +53,7 @@ class DetectorEntry:
 @dataclass
 class Tally:
     ap: list = field(default_factory=list)
+    physical: list = field(default_factory=list)
     toap: list = field(default_factory=list)
     seconds: list = field(default_factory=list)
     stages: list = field(default_factory=list)
@@ -116,8 +118,14 @@ def check_held_out(log_checkpoint: Path, seeds: range) -> str:
 
 
 def scene_objects(view: RenderedView) -> SceneObjects:
+    """The scene's ground truth in the world frame, with the station's table box."""
+    from station.station import TABLE_CENTRE_XY, TABLE_HALF_XY
+
+    X_WT = np.eye(4)
+    X_WT[:2, 3] = TABLE_CENTRE_XY
     return SceneObjects(meshes=[o.mesh for o in view.objects], poses=[o.X_WO for o in view.objects],
-                        object_ids=[o.label for o in view.objects], frame="W", obstacles=view.obstacles)
+                        object_ids=[o.label for o in view.objects], frame="W", obstacles=view.obstacles,
+                        table_pose=X_WT, table_size=(2 * TABLE_HALF_XY[0], 2 * TABLE_HALF_XY[1], 0.05))
 
 
 def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: int, log_checkpoint: Path | None,
@@ -142,7 +150,8 @@ def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: in
                     tallies[(d.name, split)].errors.append(f"seed {seed}: scene: {e!r}")
                 continue
             intrinsics = Intrinsics.from_matrix(view.K, view.depth.shape[1], view.depth.shape[0])
-            truth = scene_objects(view)
+            X_CW = np.linalg.inv(view.X_WC)
+            truth = scene_objects(view).transformed(X_CW, "C")  # GraspNet judges in the camera frame
             cloud = scene_point_cloud(truth, seed=seed)
             visible = view.visible_objects()
             target = visible[np.random.default_rng(seed).integers(len(visible))] if visible else None
@@ -155,11 +164,13 @@ def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: in
                     tally.seconds.append(time.perf_counter() - start)
                     tally.stages.append(dict(d.timings()))
                     tally.counts.append(len(grasps))
-                    tally.ap.append(evaluate_scene(grasps, truth, cloud=cloud))
+                    grasps = grasps.transformed(X_CW, "C")
+                    tally.ap.append(evaluate_scene(grasps, truth))
+                    tally.physical.append(evaluate_physical(grasps, truth, cloud=cloud))
                     if target is not None and d.toap:
                         torch.set_num_threads(torch_threads("mask"))
                         mask = Mask(view.label == target.label)
-                        target_grasps = d.run(view.depth, intrinsics, mask, view.X_WC, seed)
+                        target_grasps = d.run(view.depth, intrinsics, mask, view.X_WC, seed).transformed(X_CW, "C")
                         tally.toap.append(toap(target_grasps, truth, target.label, cloud=cloud))
                 except Exception as e:
                     tally.errors.append(f"seed {seed}: {e!r}\n{traceback.format_exc(limit=3)}")
@@ -167,10 +178,12 @@ def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: in
     rows = []
     for (name, split), t in tallies.items():
         s = summarize(t.ap) if t.ap else {"AP": float("nan"), "AP0.8": float("nan"), "AP0.4": float("nan")}
+        physical = summarize(t.physical)["AP"] if t.physical else float("nan")
         stage_names = sorted({k for st in t.stages for k in st})
         rows.append({
             "detector": name, "split": split, "scenes": len(t.ap),
             "AP": 100 * s["AP"], "AP0.8": 100 * s["AP0.8"], "AP0.4": 100 * s["AP0.4"],
+            "physical_AP": 100 * physical,
             "TOAP": 100 * float(np.mean(t.toap)) if t.toap else float("nan"),
             "detections_per_s": 1.0 / float(np.median(t.seconds)) if t.seconds else float("nan"),
             "grasps_per_scene": float(np.mean(t.counts)) if t.counts else 0.0,
@@ -184,10 +197,11 @@ def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: in
     lines = ["# Detection benchmark", "", f"FlexLoG with {weights}; {scenes} held-out cluttered scenes per split, "
              f"{objects} objects each, seeds {seed_offset}..{seed_offset + scenes - 1}; K = {k_regions}; "
              f"{held_out}.", "",
-             "| detector | split | AP | AP0.8 | AP0.4 | TOAP | det/s | grasps | errors |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| detector | split | AP | AP0.8 | AP0.4 | physical AP | TOAP | det/s | grasps | errors |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['detector']} | {r['split']} | {r['AP']:.1f} | {r['AP0.8']:.1f} | {r['AP0.4']:.1f} | "
+                     f"{r['physical_AP']:.1f} | "
                      f"{r['TOAP']:.1f} | {r['detections_per_s']:.2f} | {r['grasps_per_scene']:.0f} | "
                      f"{len(r['errors'])} |")
     lines += ["", "Median per-stage time (ms):", ""]

@@ -1,52 +1,56 @@
-"""GraspNet-1Billion AP (and TOAP) on our own scenes, with known object meshes and poses.
+"""GraspNet-1Billion AP (and TOAP) on our own scenes, with known object meshes and poses, as graspnetAPI computes it.
 
 Plain data in, numbers out: `SceneObjects` holds object meshes (each in its own frame O) with their poses X_FO in
-one frame F (the grasps' frame: world "W" or camera "C"), and a table top (a plane) plus optional extra obstacle
-meshes. `evaluate_scene` follows graspnetAPI's GraspNet AP procedure step by step:
+one frame F (the grasps' frame; GraspNet's is the camera frame "C"), a table (a box whose top face is the plane z = 0
+of its frame T) and optional extra obstacle meshes. `evaluate_scene` follows graspnetAPI 1.2.11's `eval_grasp`
+step by step (docs/metric.md has the convention and the check against graspnetAPI's own results):
 
 1. widths are clipped to [0, max_width] (0.10 m), then `flexlog.grasp.nms` (0.03 m, 30 deg);
-2. each grasp is assigned to the object whose surface is nearest to its centre: the nearest point of a scene cloud
-   sampled from the meshes (`scene_point_cloud`: area-uniform random samples, one per spacing^2 of surface, 2 mm by
-   default, fixed by a seed);
-3. the top 10 per object by predicted score are kept, then at most the top 50 in all;
-4. a grasp collides when a cloud point of any object or obstacle lies inside a finger or the palm
-   (`flexlog.gripper`, without the tail unless `EvalConfig.gripper` says otherwise) or when a box reaches below
-   the table plane (exact plane test); it is empty when fewer than `min_between` object points lie between the
-   fingers. `min_between = None` is graspnetAPI's 10 points at its 8 mm voxel density scaled to ours,
-   10 * (0.008 / spacing)^2 (160 at 2 mm), so that "empty" means the same surface area as in GraspNet.
-   Collided or empty: quality -1;
-5. otherwise force closure, as graspnetAPI (dex-net) does it: the jaws close along the grasp's closing axis y
-   through the grasp origin. From each jaw (origin +- w/2 y) a ray runs toward the other jaw over the width w; the
-   contact is its first intersection with the assigned object's mesh, which must be front-facing (the face's
-   outward normal against the ray; a back face first means the jaw starts inside the object: no contact). The
-   contact normal is that face's normal. The quality is the smallest mu in (0.2, 0.4, ..., 1.2) for which the line
-   between the contacts lies strictly inside both friction cones of half-angle atan(mu) (`antipodal_min_mu`);
-   a missing contact or no such mu: quality 0 (fails at every mu);
-6. for each mu and k = 1..50, precision@k = #(top k with 0 < quality <= mu) / k (divided by k even when fewer
-   than k grasps exist); AP = the mean over k and mu, AP_mu the mean over k at one mu.
+2. model points: per object, 20,000 area-uniform surface samples (open3d, seed 0) voxel-downsampled at 8 mm
+   (`graspnet_object`); each grasp is assigned to the object owning the posed model point nearest to its t;
+3. per object its grasps are sorted by score and the first 10 kept; the score of the 50th best of those (or of the
+   last, when fewer) is a threshold, and per object the kept grasps at or above it are evaluated;
+4. collision and empty tests in the grasp frame G against the scene points (all posed model points, obstacle points
+   sampled the same way, and the table's 8 mm grid of points), cropped to the object's model-point bounding box
+   grown by 5 cm. With w = width, d = depth: a finger is -0.02 < x < d, |z| < 0.01, w/2 < |y| < w/2 + 0.01; the
+   palm is -0.03 < x < -0.02, |y| < w/2 + 0.01, |z| < 0.01; the closing region is -0.02 < x < d, |y| <= w/2,
+   |z| < 0.01. Collided: a point in a finger or the palm. Empty: fewer than 10 points in the closing region. Either
+   scores -1;
+5. otherwise force closure on the object's SDF with the jaws closing through t + d x (the fingertips), dex-net's
+   test (`flexlog.force_closure`): the score is the smallest mu of (0.2, ..., 1.2) that holds, -1 if 1.2 fails;
+6. the evaluated grasps are sorted by score; for each mu and k = 1..50, precision@k = #(top k with
+   0 < score <= mu) / k (divided by k even when fewer than k grasps exist); AP = the mean over k and mu, AP_mu the
+   mean over k at one mu.
 
-TOAP (`toap`, `evaluate_target`) keeps the grasps whose centre lies on the target object (assigned to it, and inside
-its mesh or within 1 cm of its surface), NMS, the top 10, and averages precision@k over k = 1..10 and mu.
+TOAP (`toap`, `evaluate_target`) keeps the grasps whose t lies on the target object (nearest to it, and inside its
+mesh or within 1 cm of its surface), NMS, the top 10, judges them as above and averages precision@k over k = 1..10.
 
-Where this differs from graspnetAPI: contacts come from ray casting on the mesh instead of dex-net's SDF march; a
-grasp that fails at every mu scores 0 instead of -1 (both count as failures); the table is an exact plane test
-instead of an 8 mm grid of points; "empty" counts object points only (graspnetAPI counts every scene point near the
-object, table included); the default gripper has no tail (graspnetAPI's), `GripperModel()` restores it.
+`evaluate_physical` is a second, stricter-geometry variant beside the headline: the same selection, but the jaws'
+contacts come from exact ray casts on the mesh through t + d x, collisions from a dense surface cloud (2 mm) and an
+exact table plane, and "empty" counts object points only. It resolves thin walls (a bowl's rim) that a 2 mm SDF
+misses. It is reported as "physical AP", never instead of GraspNet AP.
+
 All numbers are fractions in [0, 1] (GraspNet reports them x 100). Everything is deterministic for the seed.
 """
 
+import hashlib
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from flexlog.force_closure import SdfGrid, close_jaws, cone_angles, graspnet_quality
 from flexlog.grasp import MAX_WIDTH, GraspSet, nms
 from flexlog.gripper import GripperModel, check_grasps, collides_with_plane
 
 MUS = (0.2, 0.4, 0.6, 0.8, 1.0, 1.2)  # friction coefficients of GraspNet's AP
-GRASPNET_EMPTY_POINTS = 10  # graspnetAPI: fewer object points between the fingers = empty ...
+GRASPNET_EMPTY_POINTS = 10  # graspnetAPI: fewer scene points between the fingers = empty ...
 GRASPNET_VOXEL = 0.008  # ... counted on model points voxel-downsampled at 8 mm
+TABLE_SIZE = (1.4, 1.6, 0.05)  # m, the station's table (and the default table box)
+# graspnetAPI's gripper boxes (m): finger height, how far behind t the fingers start, finger and palm thickness.
+BOX_HEIGHT, BOX_BACK, BOX_FINGER = 0.02, 0.02, 0.01
 
 
 class EvaluationError(ValueError):
@@ -55,7 +59,10 @@ class EvaluationError(ValueError):
 
 @dataclass
 class EvalConfig:
-    """Settings of the metric (defaults: GraspNet-1Billion's). Lengths in metres, angles in degrees."""
+    """Settings of the metric (defaults: GraspNet-1Billion's). Lengths in metres, angles in degrees.
+
+    The `physical_*` fields, `spacing`, `max_points_per_object`, `min_between` and `gripper` set only
+    `evaluate_physical`."""
 
     nms_distance: float = 0.03
     nms_angle_deg: float = 30.0
@@ -63,21 +70,26 @@ class EvalConfig:
     top_k: int = 50  # grasps kept in all; precision@k for k = 1..top_k
     mus: list[float] = field(default_factory=lambda: list(MUS))
     max_width: float = MAX_WIDTH
-    spacing: float = 0.002  # scene cloud: one sample per spacing^2 of surface
-    max_points_per_object: int = 100_000  # above it an object's cloud gets sparser
+    model_samples: int = 20_000  # surface samples per object before the voxel downsampling
+    voxel: float = GRASPNET_VOXEL  # model-point voxel size
+    table_grid: float = GRASPNET_VOXEL  # spacing of the table's points
+    crop_margin: float = 0.05  # scene points within the object's model-point box grown by this count
+    empty_points: int = GRASPNET_EMPTY_POINTS
     seed: int = 0
-    min_between: int | None = None  # None: GRASPNET_EMPTY_POINTS * (GRASPNET_VOXEL / spacing)^2
+    spacing: float = 0.002  # physical variant: one cloud sample per spacing^2 of surface
+    max_points_per_object: int = 100_000  # physical variant: above it an object's cloud gets sparser
+    min_between: int | None = None  # physical variant: None = 10 * (0.008 / spacing)^2 object points
     gripper: GripperModel = field(default_factory=lambda: GripperModel(tail_length=0.0))
     toap_top_k: int = 10
     toap_radius: float = 0.01  # a TOAP grasp's centre lies within this of the target's surface
 
     def __post_init__(self):
-        positive = ("nms_distance", "nms_angle_deg", "max_width", "spacing", "toap_radius")
+        positive = ("nms_distance", "nms_angle_deg", "max_width", "spacing", "toap_radius", "voxel", "table_grid")
         for name in positive:
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"EvalConfig.{name} must be > 0, got {value}")
-        for name in ("per_object", "top_k", "max_points_per_object", "toap_top_k"):
+        for name in ("per_object", "top_k", "max_points_per_object", "toap_top_k", "model_samples"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"EvalConfig.{name} must be >= 1, got {getattr(self, name)}")
         if not self.mus or any(not (np.isfinite(m) and m > 0) for m in self.mus):
@@ -85,13 +97,28 @@ class EvalConfig:
         self.mus = sorted(float(m) for m in self.mus)
         if self.min_between is not None and self.min_between < 0:
             raise ValueError(f"EvalConfig.min_between must be >= 0 or None, got {self.min_between}")
+        if not (np.isfinite(self.crop_margin) and self.crop_margin >= 0) or self.empty_points < 0:
+            raise ValueError(f"EvalConfig.crop_margin and empty_points must be >= 0, got {self.crop_margin}, "
+                             f"{self.empty_points}")
 
     @property
     def empty_threshold(self) -> int:
-        """Object points needed between the fingers for a grasp not to be empty."""
+        """Physical variant: object points needed between the fingers for a grasp not to be empty."""
         if self.min_between is not None:
             return int(self.min_between)
         return int(round(GRASPNET_EMPTY_POINTS * (GRASPNET_VOXEL / self.spacing) ** 2))
+
+
+def _plane_frame(point: np.ndarray, normal: np.ndarray) -> np.ndarray:
+    """X_FT of a table top: origin `point`, z = `normal`, x = F's x axis (else y) projected onto the plane."""
+    z = normal / np.linalg.norm(normal)
+    x = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = x - z * (x @ z)
+    x /= np.linalg.norm(x)
+    X = np.eye(4)
+    X[:3, :3] = np.column_stack([x, np.cross(z, x), z])
+    X[:3, 3] = point
+    return X
 
 
 @dataclass
@@ -99,9 +126,11 @@ class SceneObjects:
     """The ground truth of one scene, in frame `frame` (that of the grasps to score).
 
     meshes: M trimesh.Trimesh, each in its object frame O; poses: (M, 4, 4) X_FO; object_ids: (M,) int (default
-    0..M-1). The table top is the plane through `table_point` with upward normal `table_normal` (frame F); left at
-    None they mean the world's z = 0 plane, which needs frame "W" (give the plane for any other frame, or
-    use_table=False). obstacles: extra meshes already in F (a bin, a table mesh) that only count for collision.
+    0..M-1). The table is a box of `table_size` (lx, ly, lz) whose top face is centred at the origin of the frame T
+    given by `table_pose` (X_FT, z up); without it, the table top is the plane through `table_point` with upward
+    normal `table_normal` (its centre at `table_point`), and with neither it is the world's z = 0 plane, which needs
+    frame "W" (give the table for any other frame, or use_table=False). obstacles: extra meshes already in F (a
+    bin) that only count for collision.
     """
 
     meshes: list
@@ -112,6 +141,8 @@ class SceneObjects:
     table_normal: np.ndarray | None = None
     use_table: bool = True
     obstacles: list = field(default_factory=list)
+    table_pose: np.ndarray | None = None
+    table_size: tuple = TABLE_SIZE
 
     def __post_init__(self):
         self.meshes = list(self.meshes)
@@ -127,35 +158,55 @@ class SceneObjects:
         for i, mesh in enumerate([*self.meshes, *self.obstacles]):
             if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
                 raise EvaluationError(f"SceneObjects: mesh {i} is not a trimesh.Trimesh with faces")
-        if self.use_table:
-            if self.table_point is None and self.table_normal is None:
-                if self.frame != "W":
-                    raise EvaluationError(f"SceneObjects in frame {self.frame!r}: give table_point and "
-                                          "table_normal in that frame (the default z = 0 plane is the world's), "
-                                          "or use_table=False")
-                self.table_point, self.table_normal = np.zeros(3), np.array([0.0, 0.0, 1.0])
-            self.table_point = np.asarray(self.table_point, dtype=np.float64).reshape(3)
-            normal = np.asarray(self.table_normal, dtype=np.float64).reshape(3)
-            if not np.linalg.norm(normal) > 0:
-                raise EvaluationError("SceneObjects: table_normal must be non-zero")
-            self.table_normal = normal / np.linalg.norm(normal)
+        self.table_size = tuple(float(v) for v in self.table_size)
+        if len(self.table_size) != 3 or not all(np.isfinite(v) and v > 0 for v in self.table_size):
+            raise EvaluationError(f"SceneObjects: table_size must be 3 lengths > 0, got {self.table_size}")
+        if not self.use_table:
+            return
+        if self.table_pose is not None:
+            self.table_pose = np.asarray(self.table_pose, dtype=np.float64).reshape(4, 4)
+            if not np.all(np.isfinite(self.table_pose)):
+                raise EvaluationError("SceneObjects: table_pose must be finite")
+            self.table_point, self.table_normal = self.table_pose[:3, 3].copy(), self.table_pose[:3, 2].copy()
+            return
+        if self.table_point is None and self.table_normal is None:
+            if self.frame != "W":
+                raise EvaluationError(f"SceneObjects in frame {self.frame!r}: give table_pose (or table_point and "
+                                      "table_normal) in that frame (the default z = 0 plane is the world's), "
+                                      "or use_table=False")
+            self.table_point, self.table_normal = np.zeros(3), np.array([0.0, 0.0, 1.0])
+        self.table_point = np.asarray(self.table_point, dtype=np.float64).reshape(3)
+        normal = np.asarray(self.table_normal, dtype=np.float64).reshape(3)
+        if not np.linalg.norm(normal) > 0:
+            raise EvaluationError("SceneObjects: table_normal must be non-zero")
+        self.table_normal = normal / np.linalg.norm(normal)
+        self.table_pose = _plane_frame(self.table_point, self.table_normal)
 
     def transformed(self, X_AF: np.ndarray, frame: str) -> "SceneObjects":
         """The same scene expressed in frame A, given X_AF (4x4) the pose of the current frame F in A."""
         X_AF = np.asarray(X_AF, dtype=np.float64)
-        table = {}
-        if self.use_table:
-            table = dict(table_point=X_AF[:3, :3] @ self.table_point + X_AF[:3, 3],
-                         table_normal=X_AF[:3, :3] @ self.table_normal)
+        table = dict(table_pose=X_AF @ self.table_pose) if self.use_table else {}
         obstacles = [mesh.copy().apply_transform(X_AF) for mesh in self.obstacles]
         return SceneObjects(self.meshes, X_AF @ self.poses, self.object_ids.copy(), frame, use_table=self.use_table,
-                            obstacles=obstacles, **table)
+                            obstacles=obstacles, table_size=self.table_size, **table)
+
+    def table_points(self, grid: float = GRASPNET_VOXEL) -> np.ndarray:
+        """(N, 3) graspnetAPI's table points in F: a regular grid over the table box, int(l / grid) points from 0 to
+        l along each side l (so the spacing is a little over `grid`)."""
+        if not self.use_table:
+            return np.zeros((0, 3))
+        lx, ly, lz = self.table_size
+        axes = [np.linspace(0.0, length, int(length / grid)) for length in (lx, ly, lz)]
+        x, y, z = np.meshgrid(*axes, indexing="xy")
+        p_T = np.stack([x - lx / 2, y - ly / 2, z - lz], axis=-1).reshape(-1, 3)
+        return p_T @ self.table_pose[:3, :3].T + self.table_pose[:3, 3]
 
 
 @dataclass
 class ScenePoints:
-    """Surface samples of a scene in its frame F: points (P, 3) of the objects, object_index (P,) (index into
-    SceneObjects.meshes), obstacle_points (Q, 3), and the nominal spacing (m) they were drawn at."""
+    """Surface samples of a scene in its frame F (the physical variant and TOAP's on-target test): points (P, 3) of
+    the objects, object_index (P,) (index into SceneObjects.meshes), obstacle_points (Q, 3), and the nominal
+    spacing (m) they were drawn at."""
 
     points: np.ndarray
     object_index: np.ndarray
@@ -166,9 +217,10 @@ class ScenePoints:
 @dataclass
 class SceneResult:
     """Metric of one scene. precision: (len(mus), top_k) precision@k; ap_mu: {mu: mean over k}; ap: mean of all.
-    kept: the M evaluated grasps (sorted by descending predicted score, object_id = the assigned object's id),
-    quality (M,): -1 collided or empty, 0 no force closure, else the smallest mu that holds; object_of_grasp (M,)
-    the assigned object ids; collided, empty (M,) bool."""
+    kept: the M evaluated grasps in ranked order (descending predicted score; object_id = the assigned object's
+    id); quality (M,): the smallest mu that holds, -1 collided, empty or no force closure at the largest mu;
+    object_of_grasp (M,) the assigned object ids; collided, empty (M,) bool; input_index (M,) each kept grasp's
+    index in the grasps given."""
 
     ap: float
     ap_mu: dict[float, float]
@@ -178,6 +230,54 @@ class SceneResult:
     object_of_grasp: np.ndarray
     collided: np.ndarray
     empty: np.ndarray
+    input_index: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# graspnetAPI's object models: model points and the SDF.
+
+
+@dataclass
+class GraspNetObject:
+    """What graspnetAPI knows of one object, in its frame O: points (P, 3) its model points, sdf its SdfGrid."""
+
+    points: np.ndarray
+    sdf: SdfGrid
+
+
+def model_points(mesh: trimesh.Trimesh, samples: int = 20_000, voxel: float = GRASPNET_VOXEL,
+                 seed: int = 0) -> np.ndarray:
+    """(P, 3) graspnetAPI's model points of a mesh (its frame): `samples` area-uniform surface points (open3d,
+    seeded) averaged per `voxel`-sized cell (open3d's voxel downsampling)."""
+    import open3d as o3d
+
+    legacy = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.array(mesh.vertices, dtype=np.float64)),
+                                       o3d.utility.Vector3iVector(np.array(mesh.faces, dtype=np.int32)))
+    o3d.utility.random.seed(seed)
+    cloud = legacy.sample_points_uniformly(samples)
+    return np.asarray(cloud.voxel_down_sample(voxel).points)
+
+
+_OBJECT_CACHE: "OrderedDict[tuple, GraspNetObject]" = OrderedDict()
+_OBJECT_CACHE_SIZE = 128
+
+
+def graspnet_object(mesh: trimesh.Trimesh, config: EvalConfig | None = None) -> GraspNetObject:
+    """The model points and SDF of a mesh, cached per mesh content and settings (a scene's meshes are judged by
+    every detector)."""
+    config = config or EvalConfig()
+    vertices, faces = np.ascontiguousarray(mesh.vertices, np.float64), np.ascontiguousarray(mesh.faces, np.int64)
+    key = (hashlib.sha1(vertices.tobytes() + faces.tobytes()).hexdigest(), config.model_samples, config.voxel,
+           config.seed)
+    if key in _OBJECT_CACHE:
+        _OBJECT_CACHE.move_to_end(key)
+        return _OBJECT_CACHE[key]
+    obj = GraspNetObject(model_points(mesh, config.model_samples, config.voxel, config.seed),
+                         SdfGrid.from_mesh(vertices, faces, seed=config.seed))
+    _OBJECT_CACHE[key] = obj
+    while len(_OBJECT_CACHE) > _OBJECT_CACHE_SIZE:
+        _OBJECT_CACHE.popitem(last=False)
+    return obj
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -305,7 +405,7 @@ def _inside(points: np.ndarray, mesh: trimesh.Trimesh, X_FO: np.ndarray) -> np.n
 
 
 def _contacts(grasps: GraspSet, mesh: trimesh.Trimesh, X_FO: np.ndarray):
-    """Contacts of each grasp's jaws with the mesh (posed by X_FO) along the closing axis through the grasp origin.
+    """Contacts of each grasp's jaws with the mesh (posed by X_FO) along the closing axis through t + depth x.
 
     Returns p1, n1 (reached from the +y jaw), p2, n2 (from the -y jaw), each (K, 3) in F, and found (K,) bool:
     both rays hit the mesh first on a face turned toward them."""
@@ -314,7 +414,8 @@ def _contacts(grasps: GraspSet, mesh: trimesh.Trimesh, X_FO: np.ndarray):
     normals = mesh.face_normals @ R_FO.T
     y, w = grasps.R[:, :, 1], grasps.width
     k = len(grasps)
-    origins = np.concatenate([grasps.t + y * (w / 2)[:, None], grasps.t - y * (w / 2)[:, None]])
+    centre = grasps.t + grasps.depth[:, None] * grasps.R[:, :, 0]
+    origins = np.concatenate([centre + y * (w / 2)[:, None], centre - y * (w / 2)[:, None]])
     dirs = np.concatenate([-y, y])
     s, face = _first_hits(origins, dirs, np.concatenate([w, w]), triangles, normals)
     hit = face >= 0
@@ -342,104 +443,212 @@ def precision_at_k(quality: np.ndarray, mus=MUS, top_k: int = 50) -> np.ndarray:
     return cum / np.arange(1, top_k + 1)
 
 
-def _assign(centres: np.ndarray, cloud: ScenePoints) -> tuple[np.ndarray, np.ndarray]:
-    """(object index (K,), distance (K,) to the nearest cloud point) of each grasp centre."""
-    if len(centres) == 0 or len(cloud.points) == 0:
+def _assign(centres: np.ndarray, points: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(object index (K,), distance (K,) to the nearest point) of each grasp centre."""
+    if len(centres) == 0 or len(points) == 0:
         return np.full(len(centres), -1, dtype=np.int64), np.full(len(centres), np.inf)
-    distance, nearest = cKDTree(cloud.points).query(centres)
-    return cloud.object_index[nearest], distance
+    distance, nearest = cKDTree(points).query(centres)
+    return index[nearest], distance
 
 
-def _rank_within(groups: np.ndarray) -> np.ndarray:
-    """For each item, how many earlier items share its group (0 for the first of each group)."""
-    order = np.lexsort((np.arange(len(groups)), groups))
-    sorted_groups = groups[order]
-    first = np.r_[True, sorted_groups[1:] != sorted_groups[:-1]]
-    start = np.maximum.accumulate(np.where(first, np.arange(len(groups)), 0))
-    rank = np.empty(len(groups), dtype=np.int64)
-    rank[order] = np.arange(len(groups)) - start
-    return rank
-
-
-def _quality(grasps: GraspSet, obj: np.ndarray, scene: SceneObjects, cloud: ScenePoints, config: EvalConfig):
-    """(quality, collided, empty), each (K,), of grasps assigned to object indices `obj`."""
-    check = check_grasps(cloud.points, grasps, config.gripper, min_between=config.empty_threshold)
-    collided, empty = check.collides.copy(), check.empty
-    if len(cloud.obstacle_points):
-        collided |= check_grasps(cloud.obstacle_points, grasps, config.gripper, min_between=0).collides
-    if scene.use_table:
-        collided |= collides_with_plane(grasps, scene.table_point, scene.table_normal, config.gripper)
-    valid = ~(collided | empty)
-    quality = np.where(valid, 0.0, -1.0)
-    for i in np.unique(obj[valid]):
-        members = np.flatnonzero(valid & (obj == i))
-        p1, n1, p2, n2, found = _contacts(grasps.take(members), scene.meshes[i], scene.poses[i])
-        mu = antipodal_min_mu(p1, n1, p2, n2, config.mus, oriented=True)
-        quality[members] = np.where(found, np.atleast_1d(mu), 0.0)
-    return quality, collided, empty
-
-
-def _prepare(grasps: GraspSet, scene: SceneObjects, config: EvalConfig, cloud: ScenePoints | None):
+def _prepare(grasps: GraspSet, scene: SceneObjects, config: EvalConfig) -> GraspSet:
     if grasps.frame != scene.frame:
         raise EvaluationError(f"grasps are in frame {grasps.frame!r} but the scene is in {scene.frame!r}; "
                               "move one of them (GraspSet.transformed / SceneObjects.transformed)")
-    if cloud is None:
-        cloud = scene_point_cloud(scene, config.spacing, config.seed, config.max_points_per_object)
     clipped = grasps.take(np.arange(len(grasps)))
     clipped.width = np.clip(clipped.width, 0.0, config.max_width)
-    return clipped, cloud
+    return clipped
 
 
-def _result(kept: GraspSet, obj: np.ndarray, scene: SceneObjects, cloud: ScenePoints, config: EvalConfig,
-            top_k: int) -> SceneResult:
-    kept = kept.take(np.arange(len(kept)))
-    kept.object_id = scene.object_ids[obj] if len(obj) else np.zeros(0, dtype=np.int64)
-    quality, collided, empty = _quality(kept, obj, scene, cloud, config)
-    precision = precision_at_k(quality, config.mus, top_k)
+@dataclass
+class _Posed:
+    """A scene as graspnetAPI sees it: posed model points per object, their concatenation and owners, and every
+    point the collision test counts (models, obstacles, table)."""
+
+    models: list
+    points: np.ndarray
+    owner: np.ndarray
+    collision_points: np.ndarray
+
+
+def _posed(scene: SceneObjects, objects: list[GraspNetObject], config: EvalConfig) -> _Posed:
+    models = [obj.points @ X[:3, :3].T + X[:3, 3] for obj, X in zip(objects, scene.poses, strict=True)]
+    owner = np.concatenate([np.full(len(m), i, dtype=np.int64) for i, m in enumerate(models)]) if models else \
+        np.zeros(0, dtype=np.int64)
+    points = np.concatenate(models) if models else np.zeros((0, 3))
+    obstacles = [model_points(mesh, config.model_samples, config.voxel, config.seed) for mesh in scene.obstacles]
+    collision = np.concatenate([points, *obstacles, scene.table_points(config.table_grid)])
+    return _Posed(models, points, owner, collision)
+
+
+def _select(scores: np.ndarray, obj: np.ndarray, n_objects: int, per_object: int, top_k: int) -> np.ndarray:
+    """graspnetAPI's choice of grasps to evaluate (indices into `scores`, in object order): per object its
+    `per_object` best, then those at or above the score of the `top_k`-th best of all these."""
+    best = []
+    for i in range(n_objects):
+        members = np.flatnonzero(obj == i)
+        best.append(members[np.argsort(scores[members])[::-1]][:per_object])
+    pooled = np.concatenate(best) if best else np.zeros(0, dtype=np.int64)
+    if len(pooled) == 0:
+        return pooled
+    threshold = scores[pooled][np.argsort(scores[pooled])[::-1][min(top_k - 1, len(pooled) - 1)]]
+    return np.concatenate([b[scores[b] >= threshold] for b in best])
+
+
+def _boxes(p_G: np.ndarray, width: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """graspnetAPI's gripper-box tests of points p_G (K, N, 3) in each grasp's frame: (collides (K,), points in the
+    closing region (K,))."""
+    x, y, z = p_G[..., 0], p_G[..., 1], p_G[..., 2]
+    half, d = width[:, None] / 2, depth[:, None]
+    tall = (z > -BOX_HEIGHT / 2) & (z < BOX_HEIGHT / 2)
+    along = (x > -BOX_BACK) & (x < d)
+    outer = (y > -(half + BOX_FINGER)) & (y < half + BOX_FINGER)
+    fingers = tall & along & outer & ((y < -half) | (y > half))
+    palm = tall & outer & (x > -(BOX_BACK + BOX_FINGER)) & (x < -BOX_BACK)
+    between = tall & along & (y >= -half) & (y <= half)
+    return np.any(fingers | palm, axis=1), np.sum(between, axis=1)
+
+
+def _judge(kept: GraspSet, obj: np.ndarray, scene: SceneObjects, objects: list[GraspNetObject], posed: _Posed,
+           config: EvalConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(quality, collided, empty), each (K,), of grasps assigned to object indices `obj` (steps 4 and 5)."""
+    k = len(kept)
+    quality, collided, empty = np.full(k, -1.0), np.zeros(k, dtype=bool), np.zeros(k, dtype=bool)
+    for i in np.unique(obj):
+        members = np.flatnonzero(obj == i)
+        model = posed.models[i]
+        lo, hi = model.min(axis=0) - config.crop_margin, model.max(axis=0) + config.crop_margin
+        workspace = posed.collision_points[np.all((posed.collision_points > lo) & (posed.collision_points < hi),
+                                                  axis=1)]
+        g = kept.take(members)
+        hits, between = _boxes(np.matmul(workspace[None] - g.t[:, None], g.R), g.width, g.depth)
+        collided[members], empty[members] = hits, between < config.empty_points
+        valid = ~(hits | empty[members])
+        if not valid.any():
+            continue
+        X_OF = np.linalg.inv(scene.poses[i])
+        centres_F = g.t[valid] + g.depth[valid, None] * g.R[valid, :, 0]
+        centres_O = centres_F @ X_OF[:3, :3].T + X_OF[:3, 3]
+        axes_O = np.einsum("ji,kjl->kil", scene.poses[i][:3, :3], g.R[valid])[:, :, 1]
+        contacts = close_jaws(objects[i].sdf, centres_O, axes_O, g.width[valid])
+        quality[members[valid]] = graspnet_quality(cone_angles(contacts), config.mus)
+    return quality, collided, empty
+
+
+def _result(grasps: GraspSet, chosen: np.ndarray, obj: np.ndarray, scene: SceneObjects, objects, posed: _Posed,
+            config: EvalConfig, top_k: int, judge=None) -> SceneResult:
+    """Judges grasps[chosen] (assigned to object indices obj[chosen]) and ranks them by predicted score."""
+    kept = grasps.take(chosen)
+    kept.object_id = scene.object_ids[obj[chosen]] if len(chosen) else np.zeros(0, dtype=np.int64)
+    if judge is None:
+        quality, collided, empty = _judge(kept, obj[chosen], scene, objects, posed, config)
+    else:
+        quality, collided, empty = judge(kept, obj[chosen])
+    order = np.argsort(-kept.score)  # graspnetAPI's ranking, ties as numpy's default sort leaves them
+    kept = kept.take(order)
+    precision = precision_at_k(quality[order], config.mus, top_k)
     ap_mu = {mu: float(row.mean()) for mu, row in zip(config.mus, precision, strict=True)}
-    return SceneResult(float(precision.mean()), ap_mu, precision, quality, kept, kept.object_id.copy(), collided,
-                       empty)
+    return SceneResult(float(precision.mean()), ap_mu, precision, quality[order], kept, kept.object_id.copy(),
+                       collided[order], empty[order], chosen[order])
+
+
+def _objects(scene: SceneObjects, config: EvalConfig, objects: list | None) -> list[GraspNetObject]:
+    if objects is None:
+        return [graspnet_object(mesh, config) for mesh in scene.meshes]
+    if len(objects) != len(scene.meshes):
+        raise EvaluationError(f"{len(objects)} GraspNet objects for {len(scene.meshes)} meshes")
+    return list(objects)
 
 
 def evaluate_scene(grasps: GraspSet, scene: SceneObjects, config: EvalConfig | None = None,
-                   cloud: ScenePoints | None = None) -> SceneResult:
-    """GraspNet AP of predicted grasps (frame = scene.frame) on one scene (see the module docstring).
-
-    cloud: a `scene_point_cloud` of this scene to reuse (e.g. when scoring several detectors on it); by default it
-    is sampled from config.spacing and config.seed.
-    """
+                   objects: list[GraspNetObject] | None = None) -> SceneResult:
+    """GraspNet AP of predicted grasps (frame = scene.frame) on one scene, as graspnetAPI computes it (see the module
+    docstring). objects: the scene's `graspnet_object`s in mesh order, when they are already at hand (by default
+    they are built, and cached, from the meshes). `result.input_index` maps the kept grasps back to `grasps`."""
     config = config or EvalConfig()
-    grasps, cloud = _prepare(grasps, scene, config, cloud)
-    grasps = grasps.take(nms(grasps, config.nms_distance, np.deg2rad(config.nms_angle_deg)))  # by score
-    obj, _ = _assign(grasps.t, cloud)
-    keep = np.flatnonzero((obj >= 0) & (_rank_within(obj) < config.per_object))[:config.top_k]
-    return _result(grasps.take(keep), obj[keep], scene, cloud, config, config.top_k)
+    grasps = _prepare(grasps, scene, config)
+    objects = _objects(scene, config, objects)
+    posed = _posed(scene, objects, config)
+    survivors = nms(grasps, config.nms_distance, np.deg2rad(config.nms_angle_deg))
+    obj = np.full(len(grasps), -1, dtype=np.int64)
+    obj[survivors], _ = _assign(grasps.t[survivors], posed.points, posed.owner)
+    chosen = survivors[_select(grasps.score[survivors], obj[survivors], len(scene.meshes), config.per_object,
+                               config.top_k)]
+    return _result(grasps, chosen, obj, scene, objects, posed, config, config.top_k)
 
 
 def evaluate_target(grasps: GraspSet, scene: SceneObjects, target_id: int, config: EvalConfig | None = None,
-                    cloud: ScenePoints | None = None) -> SceneResult:
-    """Target-oriented metric: only grasps whose centre lies on object `target_id` count: assigned to it (nearest
-    surface) and inside its mesh or within config.toap_radius of its surface; then NMS and the top
-    config.toap_top_k (10); precision@k for k = 1..toap_top_k. Filtering comes before NMS so that grasps on other
-    objects never suppress the target's."""
+                    cloud: ScenePoints | None = None, objects: list[GraspNetObject] | None = None) -> SceneResult:
+    """Target-oriented metric: only grasps whose centre lies on object `target_id` count: nearest to it (a dense
+    surface cloud, `cloud` or sampled) and inside its mesh or within config.toap_radius of its surface; then NMS
+    and the top config.toap_top_k (10), judged as `evaluate_scene` judges. Filtering comes before NMS so that
+    grasps on other objects never suppress the target's."""
     config = config or EvalConfig()
     matches = np.flatnonzero(scene.object_ids == target_id)
     if len(matches) == 0:
         raise EvaluationError(f"target object id {target_id} is not in the scene (ids {scene.object_ids.tolist()})")
-    grasps, cloud = _prepare(grasps, scene, config, cloud)
-    obj, distance = _assign(grasps.t, cloud)
+    grasps = _prepare(grasps, scene, config)
+    cloud = cloud or scene_point_cloud(scene, config.spacing, config.seed, config.max_points_per_object)
+    objects = _objects(scene, config, objects)
+    posed = _posed(scene, objects, config)
+    obj, distance = _assign(grasps.t, cloud.points, cloud.object_index)
     on_target = (obj == matches[0]) & (distance <= config.toap_radius)
     maybe_inside = np.flatnonzero((obj == matches[0]) & ~on_target)
     on_target[maybe_inside] = _inside(grasps.t[maybe_inside], scene.meshes[matches[0]], scene.poses[matches[0]])
-    grasps, obj = grasps.take(np.flatnonzero(on_target)), obj[on_target]
-    keep = nms(grasps, config.nms_distance, np.deg2rad(config.nms_angle_deg))[:config.toap_top_k]
-    return _result(grasps.take(keep), obj[keep], scene, cloud, config, config.toap_top_k)
+    candidates = np.flatnonzero(on_target)
+    keep = nms(grasps.take(candidates), config.nms_distance, np.deg2rad(config.nms_angle_deg))
+    chosen = candidates[keep][:config.toap_top_k]
+    return _result(grasps, chosen, obj, scene, objects, posed, config, config.toap_top_k)
 
 
 def toap(grasps: GraspSet, scene: SceneObjects, target_id: int, config: EvalConfig | None = None,
-         cloud: ScenePoints | None = None) -> float:
+         cloud: ScenePoints | None = None, objects: list[GraspNetObject] | None = None) -> float:
     """TOAP of the grasps for object `target_id` (see `evaluate_target`)."""
-    return evaluate_target(grasps, scene, target_id, config, cloud).ap
+    return evaluate_target(grasps, scene, target_id, config, cloud, objects).ap
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The physical variant.
+
+
+def _physical_judge(kept: GraspSet, obj: np.ndarray, scene: SceneObjects, cloud: ScenePoints, config: EvalConfig):
+    check = check_grasps(cloud.points, kept, config.gripper, min_between=config.empty_threshold)
+    collided, empty = check.collides.copy(), check.empty
+    if len(cloud.obstacle_points):
+        collided |= check_grasps(cloud.obstacle_points, kept, config.gripper, min_between=0).collides
+    if scene.use_table:
+        collided |= collides_with_plane(kept, scene.table_point, scene.table_normal, config.gripper)
+    valid = ~(collided | empty)
+    quality = np.full(len(kept), -1.0)
+    for i in np.unique(obj[valid]):
+        members = np.flatnonzero(valid & (obj == i))
+        p1, n1, p2, n2, found = _contacts(kept.take(members), scene.meshes[i], scene.poses[i])
+        mu = np.atleast_1d(antipodal_min_mu(p1, n1, p2, n2, config.mus, oriented=True))
+        quality[members] = np.where(found & (mu > 0), mu, -1.0)
+    return quality, collided, empty
+
+
+def evaluate_physical(grasps: GraspSet, scene: SceneObjects, config: EvalConfig | None = None,
+                      cloud: ScenePoints | None = None) -> SceneResult:
+    """"Physical AP": GraspNet's selection and ranking, judged on exact geometry (see the module docstring).
+
+    cloud: a `scene_point_cloud` of this scene to reuse (e.g. when scoring several detectors on it); by default it
+    is sampled from config.spacing and config.seed."""
+    config = config or EvalConfig()
+    grasps = _prepare(grasps, scene, config)
+    cloud = cloud or scene_point_cloud(scene, config.spacing, config.seed, config.max_points_per_object)
+    survivors = nms(grasps, config.nms_distance, np.deg2rad(config.nms_angle_deg))
+    obj = np.full(len(grasps), -1, dtype=np.int64)
+    obj[survivors], _ = _assign(grasps.t[survivors], cloud.points, cloud.object_index)
+    chosen = survivors[_select(grasps.score[survivors], obj[survivors], len(scene.meshes), config.per_object,
+                               config.top_k)]
+    return _result(grasps, chosen, obj, scene, None, None, config, config.top_k,
+                   judge=lambda kept, o: _physical_judge(kept, o, scene, cloud, config))
+
+
+def physical_ap(grasps: GraspSet, scene: SceneObjects, config: EvalConfig | None = None,
+                cloud: ScenePoints | None = None) -> float:
+    return evaluate_physical(grasps, scene, config, cloud).ap
 
 
 def summarize(results: list[SceneResult]) -> dict:

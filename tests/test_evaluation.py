@@ -11,6 +11,7 @@ from flexlog.evaluation import (
     EvaluationError,
     SceneObjects,
     antipodal_min_mu,
+    evaluate_physical,
     evaluate_scene,
     evaluate_target,
     precision_at_k,
@@ -88,9 +89,14 @@ def test_a_grasp_closing_at_30_degrees_to_the_faces_needs_mu_0_6():
     # (tan 30 = 0.577 -> 0.6). Width 0.05 clears the rotated cube (half-diagonal reach 0.0205 m).
     result = evaluate_scene(_top_down([0.0, 0.0, CUBE / 2], phi=np.deg2rad(30.0), width=0.05), _cubes([0.0]))
     assert result.quality.tolist() == [0.6]
-    # 45 deg needs mu >= 1: quality 1.0.
-    result = evaluate_scene(_top_down([0.0, 0.0, CUBE / 2], phi=np.deg2rad(44.0), width=0.05), _cubes([0.0]))
-    assert result.quality.tolist() == [1.0]
+    # 36 deg: tan 36 = 0.73 -> 0.8.
+    result = evaluate_scene(_top_down([0.0, 0.0, CUBE / 2], phi=np.deg2rad(36.0), width=0.05), _cubes([0.0]))
+    assert result.quality.tolist() == [0.8]
+    # At 44 deg the contacts lie 0.5 mm from the cube's vertical edges. The exact faces need mu 1.0 (tan 44 = 0.97),
+    # but the 2 mm SDF's fitted plane leans over the edge, toward the closing line: GraspNet's judge gives 0.4.
+    grasp = _top_down([0.0, 0.0, CUBE / 2], phi=np.deg2rad(44.0), width=0.05)
+    assert evaluate_physical(grasp, _cubes([0.0])).quality.tolist() == [1.0]
+    assert evaluate_scene(grasp, _cubes([0.0])).quality.tolist() == [0.4]
 
 
 def test_the_jaw_swapped_twin_gets_the_same_quality():
@@ -109,8 +115,12 @@ def test_empty_and_colliding_grasps_score_minus_one():
     # Depth 0.03 puts the fingertips 1.5 cm below the table top.
     table = evaluate_scene(_top_down([0.0, 0.0, CUBE / 2], depth=0.03), scene)
     assert table.quality.tolist() == [-1.0] and table.collided[0] and not table.empty[0]
+    # Without the table nothing collides, but the jaws close at the fingertips, 1.5 cm below the cube: no contact.
     without_table = SceneObjects(scene.meshes, scene.poses, use_table=False)
-    assert evaluate_scene(_top_down([0.0, 0.0, CUBE / 2], depth=0.03), without_table).quality.tolist() == [0.2]
+    deep = evaluate_scene(_top_down([0.0, 0.0, CUBE / 2], depth=0.03), without_table)
+    assert deep.quality.tolist() == [-1.0] and not deep.collided[0] and not deep.empty[0]
+    # From 1 cm above the cube's top, depth 0.03 closes 5 mm above the table: on the cube.
+    assert evaluate_scene(_top_down([0.0, 0.0, CUBE + 0.01], depth=0.03), scene).quality.tolist() == [0.2]
     # Width 0.02 < 0.03: the fingers are inside the cube.
     inside = evaluate_scene(_top_down([0.0, 0.0, CUBE / 2], width=0.02), scene)
     assert inside.quality.tolist() == [-1.0] and inside.collided[0]
@@ -127,7 +137,7 @@ def test_a_grasp_whose_closing_line_misses_the_object_fails_every_mu():
     grasps = _top_down([0.0, 0.018, CUBE / 2])
     result = evaluate_scene(grasps, _cubes([0.0]))
     assert not result.collided[0] and not result.empty[0]
-    assert result.quality.tolist() == [0.0]
+    assert result.quality.tolist() == [-1.0]
     assert result.ap == 0.0
 
 
@@ -287,6 +297,6 @@ def test_the_scene_cloud_is_deterministic_and_uniform():
     np.testing.assert_allclose(local.max(axis=1), CUBE / 2, atol=1e-12)
     assert EvalConfig().empty_threshold == 160 and EvalConfig(spacing=0.004).empty_threshold == 40
     grasps = _top_down([[0.0, 0.0, CUBE / 2], [0.1, 0.0, CUBE / 2]], phi=[0.3, -0.5], width=0.05)
-    first, second = evaluate_scene(grasps, scene), evaluate_scene(grasps, scene, cloud=a)
-    np.testing.assert_array_equal(first.quality, evaluate_scene(grasps, scene).quality)
+    first, second = evaluate_physical(grasps, scene), evaluate_physical(grasps, scene, cloud=a)
+    np.testing.assert_array_equal(first.quality, evaluate_physical(grasps, scene).quality)
     np.testing.assert_array_equal(first.quality, second.quality)
