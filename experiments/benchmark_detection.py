@@ -5,15 +5,15 @@
     python -m experiments.benchmark_detection --out runs/ablation --scenes 20 --detectors \
         --ablation default=runs/abl/default/log.pt pointnet=runs/abl/pointnet/log.pt   # the model ablation
 
-For each object split and each held-out seed: pour `--objects` objects of that split onto the table, settle,
-render the station camera with its noise model, run every detector on the same depth image, and score the grasps
-in the camera frame with the GraspNet-1Billion metric as graspnetAPI computes it, on the known meshes and poses
-(AP, AP0.8, AP0.4), and beside it the physical AP (exact ray casts, `flexlog.evaluation.evaluate_physical`). TOAP: mask guidance from the
-label image on one visible object per scene (chosen by the seed). Reports detections per second and the per-stage
-split. Scenes use seeds `--seed_offset + i`, kept apart from the seeds training data uses (`python -m flexlog.data`
-derives 31-bit scene seeds from its base seed; `check_held_out` verifies none of them is a benchmark seed). Without
-checkpoints, FlexLoG runs the shipped weights (flexlog/weights). A scene that fails is recorded with its error and
-the run goes on. Writes report.json and report.md to `--out`.
+For each object split and each held-out seed: pour `--objects` objects of that split onto the table, settle, render
+the station camera with its noise model, run every detector on the same depth image, and score the grasps in the
+camera frame with the GraspNet-1Billion metric as graspnetAPI computes it, on the known meshes and poses (AP, AP0.8,
+AP0.4), and beside it the physical AP (exact ray casts, `flexlog.evaluation.evaluate_physical`). TOAP: mask guidance
+from the label image on one visible object per scene (chosen by the seed). Reports detections per second and the
+per-stage split. Scenes use seeds `--seed_offset + i`, kept apart from the seeds training data uses (`python -m
+flexlog.data` derives 31-bit scene seeds from its base seed; `check_held_out` verifies none of them is a benchmark
+seed). Without checkpoints, FlexLoG runs the shipped weights (flexlog/weights). A scene that fails is recorded with
+its error and the run goes on. Writes report.json and report.md to `--out`.
 """
 
 import argparse
