@@ -68,10 +68,12 @@ def test_closing_perpendicular_to_parallel_faces(box_grasps, box_model):
     axis = np.argmax(align, axis=1)
     perpendicular = g.valid & (align.max(axis=1) > 0.985)  # within 10 deg of a box axis
     assert perpendicular.any()
-    # contacts (midpoint t, half the contact distance along y) both on the two faces normal to that axis
+    # contacts (centred on the closing line t + depth x, half the contact distance along y) both on the two faces
+    # normal to that axis
     rows = np.arange(len(g))
     half = (g.width - SMALL.width_margin) / 2
-    on_faces = [np.abs(np.abs((g.t + sign * half[:, None] * y)[rows, axis]) - extents[axis] / 2) < 1e-6
+    closing = g.t + g.depth[:, None] * g.R[:, :, 0]
+    on_faces = [np.abs(np.abs((closing + sign * half[:, None] * y)[rows, axis]) - extents[axis] / 2) < 1e-6
                 for sign in (1.0, -1.0)]
     across = perpendicular & on_faces[0] & on_faces[1]
     assert across.sum() >= 0.5 * perpendicular.sum()  # the others cut an edge (contacts on adjacent faces)
@@ -87,23 +89,31 @@ def test_closing_perpendicular_to_parallel_faces(box_grasps, box_model):
 
 def test_valid_grasps_do_not_collide_with_the_box(box_grasps, box_model):
     g = box_grasps.to_grasp_set()
-    cloud = trimesh.sample.sample_surface_even(box_model.visual_mesh, 20_000, seed=7)[0]
+    # A dense sample 0.5 mm inside the faces: a finger that meets it reaches into the box, not just grazes it.
+    mesh = box_model.visual_mesh
+    cloud, face = trimesh.sample.sample_surface_even(mesh, 20_000, seed=7)
+    cloud = cloud - 0.0005 * mesh.face_normals[face]
     check = check_grasps(cloud, g, GripperModel(tail_length=SMALL.tail_length, max_width=SMALL.max_width),
                          min_between=0)
     assert not check.collides.any()
 
 
-def test_grasp_centres_between_contacts_inside_box(box_grasps, box_model):
+def test_closing_lines_centred_between_contacts_inside_box(box_grasps, box_model):
+    # GraspNet's convention: t is the grasp point (the surface point, centred between the jaws), the jaws close on
+    # the line through t + depth x, inside the object.
     g = box_grasps
     lo, hi = box_model.visual_mesh.bounds
-    t = g.t[g.valid]
-    assert np.all((t >= lo - 1e-9) & (t <= hi + 1e-9))
+    closing = (g.t + g.depth[:, None] * g.R[:, :, 0])[g.valid]
+    assert np.all((closing >= lo - 1e-9) & (closing <= hi + 1e-9))
+    assert np.all(g.depth[g.valid] > 0) and set(np.round(g.depth[g.valid], 3)) <= set(SMALL.depths)
 
 
-def test_wide_box_has_no_valid_grasps():
+def test_wide_box_has_no_grasp_below_mu_1():
     mesh = trimesh.creation.box(extents=(0.12, 0.12, 0.12))  # wider than the stroke on every axis
     g = annotate_mesh(mesh, AnnotationConfig(n_points=12, n_views=12), seed=0)
-    assert len(g) > 0 and not g.valid.any()
+    # Only chords across a 90-degree edge fit the stroke; their faces stand 45 degrees from the closing line, so
+    # they need mu > 1 (tan 45 = 1).
+    assert len(g) > 0 and not np.any((g.score > 0) & (g.score <= 1.0))
 
 
 def test_deterministic(box_model):

@@ -2,10 +2,10 @@
 
 import numpy as np
 import pytest
+import trimesh
 
 from flexlog.data.annotate import AnnotationConfig
 from flexlog.data.labels import LabelConfig, object_grasps_for, scene_labels
-from flexlog.evaluation import SceneObjects, scene_point_cloud
 from flexlog.geometry import invert
 from flexlog.gripper import check_grasps, collides_with_plane
 from station.render import render_scene
@@ -51,12 +51,15 @@ def test_no_collision_with_scene_or_table(scene):
     view, _, labels = scene
     X_CW = invert(view.X_WC)
     assert not np.any(collides_with_plane(labels, X_CW[:3, 3], X_CW[:3, 2], CONFIG.gripper))
-    # An independent, denser sample (another sampler, another seed, no clearance copy).
-    objects = SceneObjects([o.mesh for o in view.objects], np.stack([o.X_CO for o in view.objects]), frame="C",
-                           use_table=False, obstacles=[m.copy().apply_transform(X_CW) for m in view.obstacles])
-    cloud = scene_point_cloud(objects, spacing=0.0015, seed=123)
-    points = np.concatenate([cloud.points, cloud.obstacle_points])
-    check = check_grasps(points, labels, CONFIG.gripper, min_between=0)
+    # An independent, denser sample (another sampler, another seed, no clearance copy), 0.5 mm inside the
+    # surfaces: a finger that meets it reaches into an object rather than grazing it.
+    meshes = [o.mesh.copy().apply_transform(o.X_CO) for o in view.objects]
+    meshes += [m.copy().apply_transform(X_CW) for m in view.obstacles]
+    points = []
+    for i, mesh in enumerate(meshes):
+        p, face = trimesh.sample.sample_surface(mesh, int(mesh.area / 0.0015**2), seed=123 + i)
+        points.append(p - 0.0005 * mesh.face_normals[face])
+    check = check_grasps(np.concatenate(points), labels, CONFIG.gripper, min_between=0)
     assert not np.any(check.collides), check.n_colliding[check.collides]
 
 

@@ -10,14 +10,14 @@ Construction (GraspNet-1Billion's idea, made exact on our watertight meshes), ev
 3. Grasp frame G (flexlog.grasp convention): x = v; for in-plane angle a = k pi / n_angles (k < n_angles; the jaws
    are symmetric, so [0, pi) covers every closing line), y = cos(a) u + sin(a) (v x u) with u a fixed unit vector
    perpendicular to v; z = x x y.
-4. Depth d: the closing line (the grasp origin's y line) runs d / 2 beyond the surface point along v,
-   c0 = p + (d / 2) v, so the fingers (x from -0.02 to d in G) reach d / 2 past the line and start 0.02 - d / 2
-   behind it, on the approach side of p.
+4. Depth d (GraspNet's convention, docs/metric.md): the grasp point t is the surface point p and the jaws close on
+   the line through c0 = t + d v, d beyond it along the approach, where GraspNet's fingers (x from -0.02 to d in
+   G) end.
 5. Contacts: from each jaw at c0 +- (max_width / 2) y a ray runs toward the other over max_width / 2
    (`flexlog.evaluation._first_hits`, exact Moller-Trumbore on the mesh). Both first hits must be front faces (the
    face normal against the ray); otherwise (a jaw starting inside the object, or a missing contact) the grasp is
-   invalid. The grasp origin is moved along y to the midpoint of the two contacts, and width = contact distance
-   + `width_margin`; width > max_width is invalid.
+   invalid. The grasp is moved along y to centre the closing line on the two contacts (t = their midpoint
+   - d v), and width = contact distance + `width_margin`; width > max_width is invalid.
 6. Collision: the gripper boxes (`flexlog.gripper.check_grasps`, tail per `tail_length`) against a dense surface
    sample of the object itself (`collision_spacing`); a point inside a finger or the palm, or fewer than
    `min_between` points between the fingers, is invalid. The sample is doubled by a copy `clearance` (1.5 mm)
@@ -44,7 +44,7 @@ from flexlog.evaluation import MUS, _first_hits, _sample_count, antipodal_min_mu
 from flexlog.grasp import GraspSet
 from flexlog.gripper import GripperModel, check_grasps
 
-ANNOTATION_VERSION = 1  # bump when the construction changes: it is part of the cache key
+ANNOTATION_VERSION = 2  # bump when the construction changes: it is part of the cache key
 _CHUNK = 20_000  # grasps per vectorised chunk
 
 
@@ -189,7 +189,7 @@ def _frames(views: np.ndarray, n_angles: int) -> np.ndarray:
 
 
 def _candidates(points, normals, config: AnnotationConfig):
-    """All (point, view, angle, depth) candidates before contacts: R (M, 3, 3), closing-line point (M, 3),
+    """All (point, view, angle, depth) candidates before contacts: R (M, 3, 3), closing-line point t + d x (M, 3),
     depth (M,), point index (M,)."""
     views = fibonacci_sphere(config.n_views)
     frames = _frames(views, config.n_angles)  # (V, A, 3, 3)
@@ -202,7 +202,7 @@ def _candidates(points, normals, config: AnnotationConfig):
     ai = np.tile(np.repeat(np.arange(n_a), n_d), len(vi))
     di = np.tile(np.arange(n_d), len(vi) * n_a)
     depth = depths[di]
-    centre = points[pi] + (depth / 2)[:, None] * views[vi_r]
+    centre = points[pi] + depth[:, None] * views[vi_r]
     return frames[vi_r, ai], centre, depth, pi
 
 
@@ -254,7 +254,7 @@ def annotate_mesh(mesh: trimesh.Trimesh, config: AnnotationConfig | None = None,
     triangles = np.asarray(mesh.triangles, dtype=np.float64)
     face_normals = np.asarray(mesh.face_normals, dtype=np.float64)
     half = config.max_width / 2
-    radius = np.hypot(half, max(config.depths) / 2) + 1e-4
+    radius = np.hypot(half, max(config.depths)) + 1e-4
     m = len(R)
     p1, n1, p2, n2 = (np.zeros((m, 3)) for _ in range(4))
     found = np.zeros(m, dtype=bool)
@@ -267,7 +267,7 @@ def annotate_mesh(mesh: trimesh.Trimesh, config: AnnotationConfig | None = None,
         p1[sl], n1[sl], p2[sl], n2[sl], found[sl] = _contacts(R[sl], centre[sl], triangles[faces],
                                                                 face_normals[faces], half)
     width = np.linalg.norm(p1 - p2, axis=1) + config.width_margin
-    t = np.where(found[:, None], (p1 + p2) / 2, centre)
+    t = np.where(found[:, None], (p1 + p2) / 2, centre) - depth[:, None] * R[:, :, 0]
     ok = found & (width <= config.max_width)
     width = np.where(ok, width, 0.0)
     score = np.full(m, -1.0)

@@ -1,15 +1,15 @@
-"""Scene grasp labels (spec "Regional grasp-centric data", step 2): per-object annotations moved into a rendered view.
+"""Scene grasp labels (the FlexLoG paper's regional data, step 2): per-object annotations moved into a rendered view.
 
 `scene_labels(view, object_grasps)` takes the valid annotated grasps of every object in a `RenderedView`, moves them
 into the camera frame C with the object's ground-truth pose X_CO, and keeps those that
 
 1. fit the gripper: ``min_width <= width <= max_width``;
 2. come from the camera side: the approach x_G has a positive component along the viewing ray from the camera
-   centre to the grasp centre t, at most ``max_approach_angle_deg`` away from it (``x_G . t/|t| >= cos(angle)``);
-3. are observed (our visibility rule): the grasp centre t (inside the object) projects, rounded to the nearest pixel,
-   inside the image onto a pixel whose label is the grasp's own object, and the visible surface on that pixel's ray
-   is not behind the centre: ``depth_ideal[v, u] <= t_z + visible_tolerance``. So the first surface the camera sees
-   along the ray through the centre belongs to the grasped object and lies in front of the centre;
+   centre to the grasp point t, at most ``max_approach_angle_deg`` away from it (``x_G . t/|t| >= cos(angle)``);
+3. are observed (our visibility rule): the grasp point t (on the object's surface, GraspNet's convention) projects,
+   rounded to the nearest pixel, inside the image onto a pixel whose label is the grasp's own object, and the
+   visible surface on that pixel's ray is not behind the point: ``depth_ideal[v, u] <= t_z + visible_tolerance``. So the first surface the camera sees
+   along the ray through t belongs to the grasped object and lies in front of t or within the tolerance of it;
 4. miss the table: no gripper box reaches below the world plane z_W = 0 (moved into C; `collides_with_plane`);
 5. miss the full scene: no point of a dense surface sample of every object (its own included, checked again) and of
    the bin meshes (``view.obstacles``), all in C, lies in a finger, the palm or the tail (`check_grasps`,
@@ -39,7 +39,7 @@ class LabelConfig:
     """Filters of `scene_labels`. Lengths in metres, angles in degrees.
 
     max_width, min_width: the kept stroke range; max_approach_angle_deg: largest angle between the approach and the
-    camera ray to the grasp centre; visible_tolerance: how far the visible surface may lie behind the centre;
+    camera ray to the grasp point; visible_tolerance: how far the visible surface may lie behind the grasp point;
     collision_spacing: spacing of the scene's collision sample; clearance: offset of its outward copy (0 = none);
     tail_length: the gripper's approach tail (0 = fingers and palm, as in the annotation); max_points_per_mesh: cap
     of the sample per mesh; seed: of the sample (labels are deterministic for a given seed).
