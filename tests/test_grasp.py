@@ -112,3 +112,26 @@ def test_nms_suppresses_only_close_and_similar_grasps():
     np.testing.assert_array_equal(nms(g), [0, 2, 3])
     # Reversed storage order: the same grasps survive (indices into the reversed set), ranked by score.
     np.testing.assert_array_equal(nms(g.take([4, 3, 2, 1, 0])), [4, 2, 1])
+
+
+def test_a_top_down_grasp_on_a_box_is_the_row_graspnet_gives_by_hand():
+    # docs/metric.md: a 4 cm box on the table, top at z = 0.04 (world); jaws along world x, 1 cm deep.
+    import trimesh
+
+    from flexlog.evaluation import SceneObjects, evaluate_scene
+
+    x_G, y_G = np.array([0.0, 0.0, -1.0]), np.array([1.0, 0.0, 0.0])
+    R = np.column_stack([x_G, y_G, np.cross(x_G, y_G)])
+    grasp = GraspSet(R[None], [[0.0, 0.0, 0.04]], [0.05], [0.01], score=[0.7], frame="W")
+    by_hand = [0.7, 0.05, 0.02, 0.01, 0, 1, 0, 0, 0, -1, -1, 0, 0, 0, 0, 0.04, -1]
+    np.testing.assert_array_equal(grasp.to_rows(), [by_hand])
+    back = GraspSet.from_rows(np.array([by_hand]), frame="W")
+    np.testing.assert_array_equal(back.R, grasp.R)
+    np.testing.assert_array_equal(back.t, grasp.t)
+    # GraspNet closes the jaws at t + depth x, 1 cm below the top: across the box's x faces, normals on the line.
+    box = trimesh.creation.box(extents=[0.04, 0.04, 0.04])
+    X = np.eye(4)
+    X[2, 3] = 0.02
+    result = evaluate_scene(back, SceneObjects([box], [X]))
+    assert result.quality.tolist() == [0.2]
+    assert np.allclose(back.t + back.depth[:, None] * back.R[:, :, 0], [[0.0, 0.0, 0.03]])
