@@ -28,11 +28,12 @@ import numpy as np
 import torch
 
 from experiments.pipeline import station_workspace, torch_threads
-from flexlog.baselines.antipodal import AntipodalDetector
+from flexlog.baselines.antipodal import AntipodalConfig, AntipodalDetector
 from flexlog.detector import SHIPPED_HEATMAP, SHIPPED_LOG, FlexLoG
 from flexlog.evaluation import SceneObjects, evaluate_physical, evaluate_scene, scene_point_cloud, summarize, toap
 from flexlog.geometry import Intrinsics
 from flexlog.guidance import Heatmap, Mask, Uniform
+from station.clutter import resolve_clutter
 from station.render import RenderedView, render_scene
 from station.scenario import load_scenario
 from station.scene import scene_for
@@ -48,6 +49,7 @@ class DetectorEntry:
     guidance: object  # default guidance for AP (None for target-only)
     toap: bool = True  # also run mask guidance for TOAP (off for a second guidance of the same detector)
     torch_threads: int = 2  # torch's intra-op threads while this detector runs (experiments.pipeline.torch_threads)
+    config: object = None  # the detector's config, whose `workspace` follows each scene's clutter region
 
 
 @dataclass
@@ -79,20 +81,22 @@ def make_detectors(log_checkpoint: Path | None, heatmap_checkpoint: Path | None,
     entries = []
     if "uniform" in detectors:
         entries.append(DetectorEntry("FlexLoG-uniform", flexlog.detect, lambda: flexlog.last.timings, Uniform(),
-                                     torch_threads=torch_threads("uniform")))
+                                     torch_threads=torch_threads("uniform"), config=flexlog.config))
     few = torch_threads("heatmap")  # K regions (and the TOAP mask's): the compiled kernels take the cores
     if "heatmap" in detectors and flexlog.heatmap_model is not None:
         entries.append(DetectorEntry("FlexLoG-heatmap", flexlog.detect, lambda: flexlog.last.timings,
-                                     Heatmap(k=k_regions), toap="uniform" not in detectors, torch_threads=few))
+                                     Heatmap(k=k_regions), toap="uniform" not in detectors, torch_threads=few,
+                                     config=flexlog.config))
     for label, path in variants or []:
         variant = FlexLoG.from_checkpoint(path, heatmap, dataclasses.replace(flexlog.config))
         entries.append(DetectorEntry(f"FlexLoG-heatmap [{label}]", variant.detect,
                                      lambda v=variant: v.last.timings, Heatmap(k=k_regions), toap=False,
-                                     torch_threads=few))
+                                     torch_threads=few, config=variant.config))
         weights += f"; [{label}] LoG weights {path}"
     if "antipodal" in detectors:
-        baseline = AntipodalDetector()
-        entries.append(DetectorEntry("antipodal", baseline.detect, lambda: baseline.last_timings, Uniform()))
+        baseline = AntipodalDetector(AntipodalConfig(workspace=list(workspace or [])))
+        entries.append(DetectorEntry("antipodal", baseline.detect, lambda: baseline.last_timings, Uniform(),
+                                     config=baseline.config))
     return entries, weights
 
 
@@ -144,7 +148,10 @@ def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: in
             seed = seed_offset + i
             try:
                 scenario = load_scenario("demo", text=f"seed: {seed}\nobjects: {{split: {split}, count: {objects}}}")
-                view = render_scene(scenario, scene_for(scenario))[0]
+                scene = scene_for(scenario)
+                view = render_scene(scenario, scene)[0]
+                # The workspace follows the region the objects were poured into (as in the trials' pipeline).
+                box = station_workspace(resolve_clutter(scenario, scene.models()))
             except Exception as e:  # a scene that cannot be made is recorded for every detector
                 for d in detectors:
                     tallies[(d.name, split)].errors.append(f"seed {seed}: scene: {e!r}")
@@ -156,6 +163,8 @@ def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: in
             visible = view.visible_objects()
             target = visible[np.random.default_rng(seed).integers(len(visible))] if visible else None
             for d in detectors:
+                if d.config is not None:
+                    d.config.workspace = list(box)
                 tally = tallies[(d.name, split)]
                 try:
                     torch.set_num_threads(d.torch_threads)

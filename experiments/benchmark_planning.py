@@ -18,7 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from flexlog.baselines.antipodal import AntipodalDetector
+from experiments.pipeline import station_workspace
+from flexlog.baselines.antipodal import AntipodalConfig, AntipodalDetector
 from flexlog.geometry import Intrinsics
 from planning.collision import CollisionConfig, PlanningScene, obstacle_boxes, points_from_depth
 from planning.ik import solve_grasp
@@ -38,7 +39,8 @@ def pick_problems(seed: int, objects: int, grasps_per_scene: int, collision: Col
     scenario = load_scenario("demo", text=f"seed: {seed}\nobjects: {{split: novel, count: {objects}}}")
     view = render_scene(scenario, scene_for(scenario))[0]
     intrinsics = Intrinsics.from_matrix(view.K, view.depth.shape[1], view.depth.shape[0])
-    grasps = AntipodalDetector().detect(view.depth, intrinsics, None, X_WC=view.X_WC, seed=seed)
+    baseline = AntipodalDetector(AntipodalConfig(workspace=station_workspace(scenario)))
+    grasps = baseline.detect(view.depth, intrinsics, None, X_WC=view.X_WC, seed=seed)
     points = points_from_depth(view.depth, intrinsics, view.X_WC)
     scene = PlanningScene.build(scenario, obstacle_boxes(points, collision), collision.voxel, config=collision)
     q_home = np.asarray(scenario.robot.q0)

@@ -17,7 +17,7 @@ from pydrake.geometry import Meshcat
 from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import ConstantValueSource
 
-from flexlog.baselines.antipodal import AntipodalDetector
+from flexlog.baselines.antipodal import AntipodalConfig, AntipodalDetector
 from flexlog.detector import SHIPPED_HEATMAP, SHIPPED_LOG, FlexLoG
 from flexlog.geometry import Intrinsics
 from flexlog.guidance import GuidanceRequest, Heatmap, Uniform
@@ -104,8 +104,8 @@ def torch_threads(guidance: str, workers: int = 1) -> int:
 
 
 def make_detector(config: PipelineConfig):
-    if config.detector == "antipodal":
-        return AntipodalDetector()
+    if config.detector == "antipodal":  # the same workspace as FlexLoG's: the bin and the robot lie outside it
+        return AntipodalDetector(AntipodalConfig(workspace=station_workspace(config.scenario)))
     log = Path(config.log_checkpoint) if config.log_checkpoint else SHIPPED_LOG
     heatmap = Path(config.heatmap_checkpoint) if config.heatmap_checkpoint else SHIPPED_HEATMAP
     for path in (log, heatmap):

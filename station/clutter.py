@@ -18,6 +18,7 @@ footprints at `PACKING`, bounded by the table the camera sees and the robot's re
 spheres `BOX_LAYERS` deep.
 """
 
+import copy
 import dataclasses
 import math
 import time
@@ -38,6 +39,10 @@ from station.scene import Scene, choose_objects
 
 MAX_POURS = 4
 PUT_BACK_ROUNDS = 2  # objects still outside after the pours are put back by hand at most this often
+# The pour tumbles thin scans (a knife: its long axis' inertia 140x below the others) against the pile; the
+# plant's explicit gyroscopic terms then pump energy into their spin at 2 ms steps (docs/decisions.md, "Settling
+# at 1 ms"). Settling is offline, so it steps at most this long.
+SETTLE_TIME_STEP = 0.001
 # Objects may roll out of the pour region; those farther than this beyond it are poured again (or put back).
 KEEP_MARGIN = 0.12
 ARRANGE_GAP = 0.01  # m between footprints of arranged objects
@@ -303,7 +308,9 @@ class _Settler:
 
         self._scenario = scenario
         builder = DiagramBuilder()
-        plant, _ = AddMultibodyPlant(scenario.plant, builder)
+        plant_config = copy.copy(scenario.plant)
+        plant_config.time_step = min(plant_config.time_step, SETTLE_TIME_STEP)
+        plant, _ = AddMultibodyPlant(plant_config, builder)
         add_environment(plant)
         self._bodies = [add_object(plant, m, i) for i, m in enumerate(models)]
         plant.Finalize()

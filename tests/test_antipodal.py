@@ -268,21 +268,30 @@ def test_config_is_validated(field, value):
         AntipodalConfig(**{field: value})
 
 
-def test_a_fixture_beside_the_cube_gets_no_grasp(detector):
-    """A block 36 cm wide and tall (a bin, a robot's base: wider and taller than anything to pick) is left alone;
-    the cube beside it still gets its grasps."""
+def test_a_fixture_outside_the_workspace_gets_no_grasp_and_a_large_pile_still_counts():
+    """A block 36 cm wide and tall beside the cube (a bin, a robot's base) lies outside the workspace box (here the
+    camera frame is the world: X_WC = I): it gets no grasp, the cube still does. Without a workspace the block is
+    an object like any other, however large: a pile of real objects is one wide, tall cluster."""
     wall = ((-0.25, 0.05), 0.1)
     depth = np.minimum(render([CUBE]), render([wall], size=0.36))
-    grasps = detector.detect(depth, K, seed=0)
+    inside = AntipodalDetector(AntipodalConfig(workspace=[-0.05, 0.3, -0.3, 0.3, 0.0, TABLE + 0.01]))
+    grasps = inside.detect(depth, K, X_WC=np.eye(4), seed=0)
     assert_best_grasp_on_cube(grasps)
     assert np.all(np.hypot(grasps.t[:, 0] - CUBE[0][0], grasps.t[:, 1] - CUBE[0][1]) < 0.04)
+    anywhere = AntipodalDetector().detect(depth, K, X_WC=np.eye(4), seed=0)
+    assert np.any(anywhere.t[:, 0] < -0.05), "the block's edges are grasped too"
+    with pytest.raises(ValueError, match="workspace"):
+        AntipodalConfig(workspace=[0.0, 1.0, 0.0])
 
 
 def test_grasps_on_a_rendered_station_scene_lie_on_the_objects():
     """The station's oblique camera with its noise model on a small pile: grasps come from above onto the objects
-    (none on the table, the bin or the robot) and score AP > 0. Ground truth is used for checking only."""
-    _, view, intrinsics = rendered_view()
-    detector = AntipodalDetector()
+    (none on the table, the bin or the robot: they lie outside the workspace FlexLoG gets too) and score AP > 0.
+    Ground truth is used for checking only."""
+    from experiments.pipeline import station_workspace
+
+    scenario, view, intrinsics = rendered_view()
+    detector = AntipodalDetector(AntipodalConfig(workspace=station_workspace(scenario)))
     grasps = detector.detect(view.depth, intrinsics, X_WC=view.X_WC, seed=0)
     assert len(grasps) >= 10 and grasps.frame == "W"
     assert np.all(grasps.approach[:, 2] < -0.4), "from above"

@@ -170,7 +170,7 @@ def test_lazy_collision_check_equals_checking_every_grasp_first(detector):
     import dataclasses
 
     _, view, intrinsics = rendered_view()
-    box = Box((200, 120, 640, 400))
+    box = Box((150, 100, 700, 420))
     results = []
     for block in (1, 7, 100_000):
         d = FlexLoG(detector.model, config=dataclasses.replace(detector.config, check_block=block))

@@ -19,9 +19,11 @@ the image (step 2), where grasps come from above: top-down, or turned from it ab
    plane (it must hold `min_plane_share` of the voxels) heights are measured toward the camera from the farthest
    voxel: the depth image itself is the height map.
 3. Objects. Voxels higher than `min_object_height` are grouped into connected clusters (`cluster_link` cells,
-   26-neighbours). A cluster wider across than `max_cluster_width` (the smaller principal extent of its
-   footprint) or rising above `max_cluster_height` is a fixture, not something to pick (a bin, the robot's base);
-   one of fewer than `min_cluster_voxels` is a speck of noise.
+   26-neighbours); one of fewer than `min_cluster_voxels` is a speck of noise. What is not to be picked (a bin's
+   walls, the robot's base) lies outside `workspace`, a world-frame box from the static environment (the one
+   FlexLoG gets, `experiments.pipeline.station_workspace`): voxels outside it are obstacles, never seeds. Without a
+   workspace (or without X_WC) every cluster counts, however large: a pile of real objects is one wide, tall
+   cluster.
 4. Height map. The pixels' heights rasterised into `cell` squares of the table plane (the highest point per
    cell), small holes filled from their lowest known neighbours, unseen cells (shadows behind objects) at table
    height, cells the camera cannot see at all (outside the image) blocked. Smoothed over `normal_radius`, its
@@ -114,8 +116,8 @@ class AntipodalConfig:
     min_object_height: float = 0.008  # voxels higher than this above the table belong to objects
     cluster_link: float = 0.012  # cell edge of the object clustering grid
     min_cluster_voxels: int = 15  # smaller clusters are noise
-    max_cluster_width: float = 0.33  # wider clusters (smaller principal extent) are fixtures such as a bin
-    max_cluster_height: float = 0.18  # taller clusters are fixtures such as the robot's base
+    # [x_min, x_max, y_min, y_max, z_min, z_max] in the world (m): where objects to pick may lie; [] = anywhere.
+    workspace: list[float] = field(default_factory=list)
     finger_clearance: float = 0.003  # fingertips stay this far above what lies under them
     palm_clearance: float = 0.003  # the palm stays this far above the top between the fingers
     smoothing_px: int = 2  # edge-preserving mean over (2 s + 1)^2 valid pixels before anything else (0 = off)
@@ -156,8 +158,7 @@ class AntipodalConfig:
               "an integer in [0, 10] (pixels)")
         check("min_points_between", integer("min_points_between") and self.min_points_between >= 0, "an integer >= 0")
         for name in ("voxel", "seed_spacing", "cell", "normal_radius", "min_width", "max_width", "nms_distance",
-                     "plane_threshold", "min_object_height", "cluster_link", "max_cluster_width",
-                     "max_cluster_height"):
+                     "plane_threshold", "min_object_height", "cluster_link"):
             check(name, finite(name) and getattr(self, name) > 0, "> 0 (metres)")
         check("cell", self.cell <= 0.02, "<= 0.02 (metres; a height-map cell)")
         check("max_width", self.max_width > self.min_width, "> min_width")
@@ -177,6 +178,11 @@ class AntipodalConfig:
         check("nms_angle", finite("nms_angle") and 0 <= self.nms_angle <= np.pi, "in [0, pi] rad")
         check("approach_weight", finite("approach_weight") and 0 <= self.approach_weight <= 1, "in [0, 1]")
         check("min_plane_share", finite("min_plane_share") and 0 < self.min_plane_share <= 1, "in (0, 1]")
+        box = self.workspace
+        check("workspace", isinstance(box, list | tuple) and (len(box) == 0 or (
+            len(box) == 6 and all(isinstance(v, int | float) and np.isfinite(v) for v in box)
+            and all(box[2 * i] < box[2 * i + 1] for i in range(3)))),
+            "[] or [x_min, x_max, y_min, y_max, z_min, z_max] (m, world frame) with min < max")
 
 
 class AntipodalDetector:
@@ -249,6 +255,9 @@ class AntipodalDetector:
                                                        (scene.n, scene.p0) if scene.has_plane else None)
         lap("guidance")
         eligible = scene.find_objects(cfg)
+        if cfg.workspace and X_WC is not None:
+            p_W = scene.points @ X_WC[:3, :3].T + X_WC[:3, 3]
+            eligible &= np.all((p_W >= cfg.workspace[0::2]) & (p_W <= cfg.workspace[1::2]), axis=1)
         if target_mask is not None:
             eligible &= scene.voxel_share(target_mask) >= 0.5
         eligible = np.flatnonzero(eligible)
@@ -390,18 +399,7 @@ class _Scene:
         labels, count = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
         label = labels[cells[:, 0], cells[:, 1], cells[:, 2]] - 1
         size = np.bincount(label, minlength=count)
-        top = np.zeros(count)
-        np.maximum.at(top, label, uvh[:, 2])
-        # The smaller principal extent of each cluster's footprint, across its 2-D covariance's major axis.
-        u, v = uvh[:, 0], uvh[:, 1]
-        mean_u, mean_v, uu, vv, uv = (np.bincount(label, weights=w, minlength=count) / np.maximum(size, 1)
-                                      for w in (u, v, u * u, v * v, u * v))
-        major = 0.5 * np.arctan2(2 * (uv - mean_u * mean_v), (uu - mean_u**2) - (vv - mean_v**2))
-        across = -(u - mean_u[label]) * np.sin(major[label]) + (v - mean_v[label]) * np.cos(major[label])
-        lo, hi = np.full(count, np.inf), np.full(count, -np.inf)
-        np.minimum.at(lo, label, across)
-        np.maximum.at(hi, label, across)
-        good = (size >= cfg.min_cluster_voxels) & (hi - lo <= cfg.max_cluster_width) & (top <= cfg.max_cluster_height)
+        good = size >= cfg.min_cluster_voxels
         self.objects[above] = good[label]
         return self.objects.copy()
 

@@ -8,8 +8,9 @@ into the camera frame C with the object's ground-truth pose X_CO, and keeps thos
    centre to the grasp point t, at most ``max_approach_angle_deg`` away from it (``x_G . t/|t| >= cos(angle)``);
 3. are observed (our visibility rule): the grasp point t (on the object's surface, GraspNet's convention) projects,
    rounded to the nearest pixel, inside the image onto a pixel whose label is the grasp's own object, and the
-   visible surface on that pixel's ray is not behind the point: ``depth_ideal[v, u] <= t_z + visible_tolerance``. So the first surface the camera sees
-   along the ray through t belongs to the grasped object and lies in front of t or within the tolerance of it;
+   visible surface on that pixel's ray is not behind the point: ``depth_ideal[v, u] <= t_z + visible_tolerance``.
+   So the first surface the camera sees along the ray through t belongs to the grasped object and lies in front
+   of t or within the tolerance of it;
 4. miss the table: no gripper box reaches below the world plane z_W = 0 (moved into C; `collides_with_plane`);
 5. miss the full scene: no point of a dense surface sample of every object (its own included, checked again) and of
    the bin meshes (``view.obstacles``), all in C, lies in a finger, the palm or the tail (`check_grasps`,
