@@ -4,7 +4,8 @@ Per region: the theta bin chosen by the model plus its residual gives theta = (p
 its width w = width_ref * exp(width_log[bin]); the top anchors (gamma_j, beta_i) with |gamma| < max_gamma give
 rotations R_LG = R0(theta) Rz(gamma) Ry(beta) in the region frame L, with centres at the region centre plus the
 anchor's offset (max_offset x prediction, in L). Both go to the camera frame through R_CL. Score = the anchor's
-probability times the probability of the chosen theta bin.
+probability times the probability of the chosen theta bin. The centre is the row's t, GraspNet's grasp point; with
+the fixed depth the jaws close `depth` past it (docs/metric.md).
 """
 
 from dataclasses import dataclass
