@@ -42,15 +42,15 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from flexlog.force_closure import SdfGrid, close_jaws, cone_angles, graspnet_quality
-from flexlog.grasp import MAX_WIDTH, GraspSet, nms
+from flexlog.grasp import DEFAULT_HEIGHT, MAX_WIDTH, GraspSet, nms
 from flexlog.gripper import GripperModel, check_grasps, collides_with_plane
 
 MUS = (0.2, 0.4, 0.6, 0.8, 1.0, 1.2)  # friction coefficients of GraspNet's AP
 GRASPNET_EMPTY_POINTS = 10  # graspnetAPI: fewer scene points between the fingers = empty ...
 GRASPNET_VOXEL = 0.008  # ... counted on model points voxel-downsampled at 8 mm
 TABLE_SIZE = (1.4, 1.6, 0.05)  # m, the station's table (and the default table box)
-# graspnetAPI's gripper boxes (m): finger height, how far behind t the fingers start, finger and palm thickness.
-BOX_HEIGHT, BOX_BACK, BOX_FINGER = 0.02, 0.02, 0.01
+# graspnetAPI's gripper boxes: fingers and palm of its numbers, no tail; its test ignores the row's height (0.02 m).
+GRASPNET_GRIPPER = GripperModel(tail_length=0.0)
 
 
 class EvaluationError(ValueError):
@@ -495,20 +495,6 @@ def _select(scores: np.ndarray, obj: np.ndarray, n_objects: int, per_object: int
     return np.concatenate([b[scores[b] >= threshold] for b in best])
 
 
-def _boxes(p_G: np.ndarray, width: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """graspnetAPI's gripper-box tests of points p_G (K, N, 3) in each grasp's frame: (collides (K,), points in the
-    closing region (K,))."""
-    x, y, z = p_G[..., 0], p_G[..., 1], p_G[..., 2]
-    half, d = width[:, None] / 2, depth[:, None]
-    tall = (z > -BOX_HEIGHT / 2) & (z < BOX_HEIGHT / 2)
-    along = (x > -BOX_BACK) & (x < d)
-    outer = (y > -(half + BOX_FINGER)) & (y < half + BOX_FINGER)
-    fingers = tall & along & outer & ((y < -half) | (y > half))
-    palm = tall & outer & (x > -(BOX_BACK + BOX_FINGER)) & (x < -BOX_BACK)
-    between = tall & along & (y >= -half) & (y <= half)
-    return np.any(fingers | palm, axis=1), np.sum(between, axis=1)
-
-
 def _judge(kept: GraspSet, obj: np.ndarray, scene: SceneObjects, objects: list[GraspNetObject], posed: _Posed,
            config: EvalConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(quality, collided, empty), each (K,), of grasps assigned to object indices `obj` (steps 4 and 5)."""
@@ -521,9 +507,10 @@ def _judge(kept: GraspSet, obj: np.ndarray, scene: SceneObjects, objects: list[G
         workspace = posed.collision_points[np.all((posed.collision_points > lo) & (posed.collision_points < hi),
                                                   axis=1)]
         g = kept.take(members)
-        hits, between = _boxes(np.matmul(workspace[None] - g.t[:, None], g.R), g.width, g.depth)
-        collided[members], empty[members] = hits, between < config.empty_points
-        valid = ~(hits | empty[members])
+        g.height = np.full(len(g), DEFAULT_HEIGHT)
+        check = check_grasps(workspace, g, GRASPNET_GRIPPER, min_between=config.empty_points)
+        collided[members], empty[members] = check.collides, check.empty
+        valid = ~(check.collides | check.empty)
         if not valid.any():
             continue
         X_OF = np.linalg.inv(scene.poses[i])
