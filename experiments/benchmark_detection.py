@@ -4,6 +4,8 @@
         [--log_checkpoint path/to/log.pt] [--heatmap_checkpoint path/to/heatmap.pt]
     python -m experiments.benchmark_detection --out runs/ablation --scenes 20 --detectors \
         --ablation default=runs/abl/default/log.pt pointnet=runs/abl/pointnet/log.pt   # the model ablation
+    python -m experiments.benchmark_detection --out runs/decode_depth --scenes 8 --splits seen novel \
+        --seed_offset 2000000 --detectors --decode_depths 0.01 0.02 0.03   # tune the decode depth
 
 For each object split and each held-out seed: pour `--objects` objects of that split onto the table, settle, render
 the station camera with its noise model, run every detector on the same depth image, and score the grasps in the
@@ -68,10 +70,11 @@ DETECTORS = ("uniform", "heatmap", "antipodal")
 
 def make_detectors(log_checkpoint: Path | None, heatmap_checkpoint: Path | None, k_regions: int,
                    workspace: list[float] | None = None, detectors: tuple[str, ...] = DETECTORS,
-                   variants: list[tuple[str, Path]] | None = None) -> tuple[list[DetectorEntry], str]:
+                   variants: list[tuple[str, Path]] | None = None,
+                   decode_depths: list[float] | None = None) -> tuple[list[DetectorEntry], str]:
     """The detectors to compare: FlexLoG with uniform and heatmap guidance and the antipodal baseline (those named
     in `detectors`), plus FlexLoG-heatmap with each (label, LoG checkpoint) of `variants` (a model ablation; they
-    share the heatmap network)."""
+    share the heatmap network) and with each of `decode_depths` (m) as its decode depth."""
     log = log_checkpoint if log_checkpoint is not None else SHIPPED_LOG
     heatmap = heatmap_checkpoint if heatmap_checkpoint is not None else SHIPPED_HEATMAP
     flexlog = FlexLoG.from_checkpoint(log, heatmap)
@@ -93,6 +96,12 @@ def make_detectors(log_checkpoint: Path | None, heatmap_checkpoint: Path | None,
                                      lambda v=variant: v.last.timings, Heatmap(k=k_regions), toap=False,
                                      torch_threads=few, config=variant.config))
         weights += f"; [{label}] LoG weights {path}"
+    for depth in decode_depths or []:
+        config = dataclasses.replace(flexlog.config, decode=dataclasses.replace(flexlog.config.decode, depth=depth))
+        variant = FlexLoG.from_checkpoint(log, heatmap, config)
+        entries.append(DetectorEntry(f"FlexLoG-heatmap [depth {100 * depth:g} cm]", variant.detect,
+                                     lambda v=variant: v.last.timings, Heatmap(k=k_regions), toap=False,
+                                     torch_threads=few, config=variant.config))
     if "antipodal" in detectors:
         baseline = AntipodalDetector(AntipodalConfig(workspace=list(workspace or [])))
         entries.append(DetectorEntry("antipodal", baseline.detect, lambda: baseline.last_timings, Uniform(),
@@ -134,11 +143,12 @@ def scene_objects(view: RenderedView) -> SceneObjects:
 
 def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: int, log_checkpoint: Path | None,
         heatmap_checkpoint: Path | None, k_regions: int, detectors: tuple[str, ...] = DETECTORS,
-        variants: list[tuple[str, Path]] | None = None) -> dict:
+        variants: list[tuple[str, Path]] | None = None, decode_depths: list[float] | None = None) -> dict:
     workspace = station_workspace(load_scenario("demo"))
-    detectors, weights = make_detectors(log_checkpoint, heatmap_checkpoint, k_regions, workspace, detectors, variants)
+    detectors, weights = make_detectors(log_checkpoint, heatmap_checkpoint, k_regions, workspace, detectors, variants,
+                                        decode_depths)
     if not detectors:
-        raise ValueError("no detector to run: name at least one of --detectors or give --ablation")
+        raise ValueError("no detector to run: name at least one of --detectors, --ablation or --decode_depths")
     sentences = [check_held_out(path, range(seed_offset, seed_offset + scenes))
                  for path in [log_checkpoint or SHIPPED_LOG] + [p for _, p in variants or []]]
     held_out = "; ".join(dict.fromkeys(sentences))  # each distinct sentence once
@@ -237,6 +247,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="which of FlexLoG-uniform, FlexLoG-heatmap and the antipodal baseline to run")
     parser.add_argument("--ablation", nargs="+", default=[], metavar="LABEL=LOG.pt",
                         help="also FlexLoG-heatmap with these LoG checkpoints (the model ablation)")
+    parser.add_argument("--decode_depths", nargs="+", type=float, default=[], metavar="METRES",
+                        help="also FlexLoG-heatmap with each of these decode depths (m), e.g. 0.01 0.02")
     args = parser.parse_args(argv)
     variants = []
     for item in args.ablation:
@@ -247,10 +259,13 @@ def main(argv: list[str] | None = None) -> int:
     for path in [args.log_checkpoint, args.heatmap_checkpoint] + [p for _, p in variants]:
         if path is not None and not path.is_file():
             parser.error(f"checkpoint not found: {path}")
-    if not args.detectors and not variants:
-        parser.error("nothing to run: --detectors is empty and there is no --ablation")
+    for depth in args.decode_depths:
+        if not 0.0 <= depth <= 0.04:  # 0 to the 2F-85's usable finger length past the surface
+            parser.error(f"--decode_depths takes depths in metres from 0 to 0.04, got {depth}")
+    if not args.detectors and not variants and not args.decode_depths:
+        parser.error("nothing to run: --detectors is empty and there is no --ablation or --decode_depths")
     run(args.out, args.scenes, args.objects, args.splits, args.seed_offset, args.log_checkpoint,
-        args.heatmap_checkpoint, args.k_regions, tuple(args.detectors), variants)
+        args.heatmap_checkpoint, args.k_regions, tuple(args.detectors), variants, args.decode_depths)
     return 0
 
 

@@ -59,8 +59,18 @@ def test_benchmark_cli_rejects_a_bad_ablation_and_an_empty_run(capsys):
 
     for argv, message in ((["--ablation", "no_equals_sign"], "LABEL=LOG.pt"),
                           (["--ablation", "x=/no/such/log.pt"], "checkpoint not found"),
+                          (["--decode_depths", "2"], "from 0 to 0.04"),
                           (["--detectors"], "nothing to run")):
         with pytest.raises(SystemExit) as exit_info:
             main(argv)
         assert exit_info.value.code == 2
         assert message in capsys.readouterr().err
+
+
+def test_decode_depth_variants_differ_only_in_their_depth():
+    from experiments.benchmark_detection import make_detectors
+
+    entries, _ = make_detectors(None, None, 8, detectors=(), decode_depths=[0.01, 0.025])
+    assert [e.name for e in entries] == ["FlexLoG-heatmap [depth 1 cm]", "FlexLoG-heatmap [depth 2.5 cm]"]
+    assert [e.config.decode.depth for e in entries] == [0.01, 0.025]
+    assert entries[0].config.decode.width_margin == entries[1].config.decode.width_margin
