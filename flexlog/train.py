@@ -178,7 +178,15 @@ class TrainingData:
         return len(self.arrays["points_L"])
 
     def split(self, val_every: int, view_level: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """(train, validation) indices of regions (or views): validation = scene % val_every == 0."""
+        """(train, validation) indices of regions (or views): validation = scene % val_every == 0. Data of the
+        corpus, whose validation scenes hold the validation shapes, must be split at its own `val_every`."""
+        import yaml
+
+        datagen = yaml.safe_load(self.config_text) if self.config_text else None
+        if isinstance(datagen, dict) and datagen.get("split") == "corpus":
+            data_every = int(datagen.get("val_every", 10))
+            _check(val_every == data_every, f"{self.folder}: the data's validation scenes (held-out shapes) are "
+                   f"those of index % {data_every} == 0, but val_every is {val_every}; set val_every: {data_every}")
         scene = self.arrays["view_scene" if view_level else "scene"]
         val = scene % val_every == 0
         return np.flatnonzero(~val), np.flatnonzero(val)

@@ -21,7 +21,7 @@ from station.depth_noise import DepthNoiseConfig
 # UR5e home: arm raised over the table, tool pointing down, out of the camera's view of the workspace.
 UR5E_HOME = [0.0, -1.9, 1.9, -1.571, -1.571, 0.0]
 
-OBJECT_SPLITS = ("seen", "similar", "novel", "ycb")  # ycb: the YCB scans, for evaluation only
+OBJECT_SPLITS = ("seen", "similar", "novel", "ycb", "corpus", "corpus_val")  # ycb: evaluation only; corpus: training
 CLUTTER_MODES = ("cluttered", "arranged", "none")
 # What an "auto" clutter region and pouring box (`clutter.extent: []`, `clutter.box_size: 0`) are at least: the
 # sizes the procedural objects were always laid out in, so that their scenes stay as they were.

@@ -108,6 +108,12 @@ def test_generate_resume_regenerate(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match=r"config.yaml.*regions_per_view"):
         run(tiny_config(tmp_path, regions_per_view=8), out, show_progress=False)
 
+    # A config file from before a field was added resumes when the new field keeps its default.
+    text = (out / "config.yaml").read_text()
+    assert "val_every: 10\n" in text
+    (out / "config.yaml").write_text(text.replace("val_every: 10\n", ""))
+    assert run(config, out, show_progress=False) == []
+
 
 def test_failed_scene_recorded(tmp_path, monkeypatch):
     out = tmp_path / "data"

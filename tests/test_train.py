@@ -90,6 +90,14 @@ def test_validation_split_by_scene(data):
     assert set(d.arrays["view_scene"][vv]) == {0, 3} and len(tv) == 4
 
 
+def test_corpus_data_is_split_where_its_validation_shapes_are(data):
+    d = train.TrainingData(data)
+    d.config_text = "split: corpus\nval_every: 3\n"
+    assert set(d.arrays["scene"][d.split(3)[1]]) == {0, 3}
+    with pytest.raises(ValueError, match="index % 3 == 0, but val_every is 10"):
+        d.split(10)
+
+
 def test_loss_decreases_on_the_training_set(data, tmp_path):
     config = train.load_config(text=TINY + "")
     config.log.epochs, config.log.shift_epochs, config.log.lr = 8, 0, 3e-3

@@ -36,6 +36,7 @@ from station.scenario import CameraMount
 
 TARGET_FIELDS = LoGTargets._fields
 CLUTTER_MIX = ("alternate", "random", "cluttered", "arranged")
+TRAINING_SPLITS = ("seen", "corpus")  # corpus: station.objects.corpus (its validation scenes use corpus_val)
 
 
 @dataclass
@@ -67,7 +68,9 @@ class DatagenConfig:
     """Everything that decides the generated data (written to ``<out>/config.yaml``).
 
     seed: base seed (scene seeds derive from it); scenes: total scenes; shard_size: scenes per shard;
-    views_per_scene: camera poses per scene; objects: objects per scene (library split `split`);
+    views_per_scene: camera poses per scene; objects: objects per scene (library split `split`: 'seen', or
+    'corpus', the training corpus, whose validation scenes draw its validation shapes); val_every: scenes with index
+    % val_every == 0 are validation scenes (the trainer's `val_every` must match);
     clutter_mix: 'alternate' (even scenes cluttered, odd arranged), 'random' (seeded draw), or a single mode;
     regions_per_view: k of `make_samples`; region_radius: metres; settle_time: clutter settling (s);
     cache_dir: annotation cache ('' = the default)."""
@@ -78,6 +81,7 @@ class DatagenConfig:
     views_per_scene: int = 4
     objects: int = 8
     split: str = "seen"
+    val_every: int = 10
     clutter_mix: str = "alternate"
     settle_time: float = 1.5
     regions_per_view: int = 128
@@ -93,8 +97,10 @@ class DatagenConfig:
         _check(1 <= self.objects <= 30, f"objects must be in [1, 30], got {self.objects}")
         _check(self.split not in ("ycb", "novel", "similar"),
                f"split {self.split!r} is held out for evaluation (the trials and benchmarks); training data is "
-               "generated from the 'seen' split only")
-        _check(self.split == "seen", f"split must be 'seen' (training data), got {self.split!r}")
+               "generated from the 'seen' split or the 'corpus' only")
+        _check(self.split in TRAINING_SPLITS, f"split must be one of {TRAINING_SPLITS} (training data), got "
+               f"{self.split!r}")
+        _check(self.val_every >= 2, f"val_every must be >= 2, got {self.val_every}")
         _check(self.clutter_mix in CLUTTER_MIX, f"clutter_mix must be one of {CLUTTER_MIX}, got {self.clutter_mix!r}")
         _check(1 <= self.regions_per_view <= 4096, f"regions_per_view must be in [1, 4096], got "
                f"{self.regions_per_view}")
@@ -162,6 +168,13 @@ def sample_camera_mounts(cap: CameraCap, n: int, seed: int) -> list[CameraMount]
     return mounts
 
 
+def scene_split(config: DatagenConfig, scene: int) -> str:
+    """The object split scene `scene` draws from: the corpus's validation shapes for its validation scenes."""
+    if config.split == "corpus" and scene % config.val_every == 0:
+        return "corpus_val"
+    return config.split
+
+
 def scenario_for(config: DatagenConfig, scene: int):
     """The station Scenario of scene `scene`: its seed, objects and clutter mode."""
     from station.scenario import Scenario
@@ -169,7 +182,8 @@ def scenario_for(config: DatagenConfig, scene: int):
     base = Scenario()
     return dataclasses.replace(
         base, seed=scene_seed(config.seed, scene),
-        objects=dataclasses.replace(base.objects, split=config.split, count=config.objects, names=[]),
+        objects=dataclasses.replace(base.objects, split=scene_split(config, scene), count=config.objects,
+                                    names=[]),
         clutter=dataclasses.replace(base.clutter, mode=clutter_mode(config, scene), settle_time=config.settle_time))
 
 
@@ -282,9 +296,12 @@ def _prepare_out(config: DatagenConfig, out: Path) -> None:
             import yaml
 
             a, b = yaml.safe_load(old) or {}, yaml.safe_load(text) or {}
-            keys = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
-            raise ValueError(f"{file} was written by a different config (differing keys: {keys or 'formatting'}); "
-                             "use another --out or the same config to resume")
+            defaults = yaml.safe_load(yaml_dump_typed(DatagenConfig())) or {}
+            # A key the older file lacks matches when the new value is its default (fields added since).
+            keys = sorted(k for k in set(a) | set(b) if a.get(k, defaults.get(k)) != b.get(k))
+            if keys:
+                raise ValueError(f"{file} was written by a different config (differing keys: {keys}); use another "
+                                 "--out or the same config to resume")
     else:
         tmp = file.with_name(".config.yaml.tmp")
         tmp.write_text(text)

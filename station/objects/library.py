@@ -6,6 +6,8 @@
 - ``novel``: families never used for training.
 - ``ycb``: not procedural: the YCB scans (`station.objects.ycb`), for evaluation only; ``list_objects`` and
   ``make_object`` hand its names ("ycb/003_cracker_box") on to that module.
+- ``corpus`` and ``corpus_val``: the training corpus's training and validation shapes (`station.objects.corpus`;
+  names "corpus/<source>_<index>"), for training data only.
 
 Objects are named ``"<split>/<family>_<index:02d>"`` (e.g. ``"novel/torus_02"``). An object is a pure function of
 its name: the random generator is seeded with a CRC-32 of the name (stable across runs and machines, unlike
@@ -21,7 +23,8 @@ from station.objects.model import ObjectModel, build_object_model
 from station.objects.procedural import make_shape
 
 SPLITS = ("seen", "similar", "novel")  # the procedural splits
-ALL_SPLITS = (*SPLITS, "ycb")
+CORPUS_SPLITS = ("corpus", "corpus_val")  # the training corpus (station.objects.corpus)
+ALL_SPLITS = (*SPLITS, "ycb", *CORPUS_SPLITS)
 
 # Bump when a change to the generators is meant to change the objects (it is part of every seed).
 LIBRARY_VERSION = 1
@@ -99,6 +102,10 @@ def list_objects(split: str) -> list[str]:
         from station.objects import ycb
 
         return ycb.list_ycb()
+    if split in CORPUS_SPLITS:
+        from station.objects import corpus
+
+        return corpus.corpus_names(split)
     return [f"{split}/{family}_{i:02d}" for family, (count, _) in _check_split(split).items() for i in range(count)]
 
 
@@ -140,6 +147,13 @@ def make_object(name: str) -> ObjectModel:
         try:
             return ycb.make_ycb_object(name)
         except ycb.YcbError as exc:
+            raise ValueError(str(exc)) from exc
+    if isinstance(name, str) and name.startswith("corpus/"):
+        from station.objects import corpus
+
+        try:
+            return corpus.make_corpus_object(name)
+        except corpus.CorpusError as exc:
             raise ValueError(str(exc)) from exc
     split, family, _ = _parse(name)
     overrides = _PLAN[split][family][1]

@@ -15,7 +15,7 @@ import trimesh
 
 from station.objects.geometry import hull_mesh, obj_text
 
-MODEL_SPLITS = ("seen", "similar", "novel", "ycb", "user")
+MODEL_SPLITS = ("seen", "similar", "novel", "ycb", "user", "corpus")
 
 
 class SharedMesh(trimesh.Trimesh):
