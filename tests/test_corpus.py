@@ -80,3 +80,12 @@ def test_corpus_data_validates_on_held_out_shapes():
         DatagenConfig(split="novel")
     with pytest.raises(ValueError, match="training data"):
         DatagenConfig(split="corpus_val")
+
+
+def test_a_missing_data_package_says_what_to_install():
+    from station.objects.data_packages import package_folder
+
+    with pytest.raises(corpus.CorpusError, match=r"pip install no-such-package==1\.0"):
+        package_folder("no_such_package_xyz", "data", "no-such-package==1.0", corpus.CorpusError)
+    with pytest.raises(corpus.CorpusError, match="has no missing_folder folder"):
+        package_folder("pybullet_data", "missing_folder", corpus.PYBULLET, corpus.CorpusError)

@@ -22,7 +22,6 @@ with the CRC-32 of the name, like the procedural library), and memoised by the l
 """
 
 import functools
-import importlib.util
 import zlib
 from pathlib import Path
 
@@ -30,6 +29,7 @@ import numpy as np
 import trimesh
 from scipy.interpolate import PchipInterpolator
 
+from station.objects.data_packages import package_folder
 from station.objects.geometry import (
     MAX_PIECE_VERTICES,
     GeometryError,
@@ -105,14 +105,8 @@ class CorpusError(RuntimeError):
 
 @functools.cache
 def urdf_dir() -> Path:
-    """pybullet_data's random_urdfs folder, found without importing pybullet."""
-    spec = importlib.util.find_spec("pybullet_data")
-    if spec is None or not spec.submodule_search_locations:
-        raise CorpusError(f"the corpus's 'urdf' shapes need {PYBULLET}: pip install -e '.[train]' (or make setup)")
-    folder = Path(next(iter(spec.submodule_search_locations))) / "random_urdfs"
-    if not folder.is_dir():
-        raise CorpusError(f"{folder}: pybullet_data has no random_urdfs; reinstall {PYBULLET}")
-    return folder
+    """pybullet_data's random_urdfs folder (the `train` extra), found without importing pybullet."""
+    return package_folder("pybullet_data", "random_urdfs", PYBULLET, CorpusError)
 
 
 def corpus_names(split: str = "corpus") -> list[str]:
