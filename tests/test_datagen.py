@@ -140,3 +140,32 @@ def test_workers_match_serial(tmp_path):
         a, b = arrays(shard_path(tmp_path / "serial", i)), arrays(shard_path(tmp_path / "parallel", i))
         for k in a:
             assert np.array_equal(a[k], b[k], equal_nan=k != "offset_mask"), k
+
+
+def test_objects_are_annotated_ahead_over_the_workers(tmp_path):
+    from flexlog.data.annotate import cache_file
+    from station.objects import make_object
+
+    config = tiny_config(tmp_path)
+    names = generate.scene_object_names(config, 0) + generate.scene_object_names(config, 1)
+    assert len(names) == 6 and all(n.startswith("seen/") for n in names)
+    report = generate.annotate_objects(config, names + ["seen/no_such_object_00"], workers=2, show_progress=False)
+    assert report["objects"] == len(set(names)) + 1
+    assert [f["name"] for f in report["failed"]] == ["seen/no_such_object_00"]
+    assert "no_such_object" in report["failed"][0]["error"]
+    for n in set(names):
+        assert cache_file(make_object(n), config.annotation, config.cache_dir).is_file()
+    again = generate.annotate_objects(config, names, workers=1, show_progress=False)
+    assert again["failed"] == [] and again["seconds"] < report["seconds"]  # read from the cache
+
+
+def test_ray_address_without_ray_says_what_to_install(tmp_path, monkeypatch):
+    import sys
+
+    from flexlog.data.__main__ import main
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray fails as if not installed
+    with pytest.raises(SystemExit, match=r"pip install -e '\.\[ray\]'"):
+        main(["--out", str(tmp_path / "d"), "--scenes", "1", "--ray_address", "auto", "--no_progress"])
+    with pytest.raises(SystemExit, match="--workers must be >= 1"):
+        main(["--out", str(tmp_path / "d"), "--workers", "0"])

@@ -4,7 +4,7 @@ Resumable: rerun the same command to finish the missing shards (see flexlog.data
 
 import argparse
 
-from flexlog.data.generate import load_config, run
+from flexlog.data.generate import RayNotInstalled, load_config, run
 
 
 def main(argv=None) -> None:
@@ -17,9 +17,11 @@ def main(argv=None) -> None:
     parser.add_argument("--scenes", type=int)
     parser.add_argument("--shard_size", type=int, help="scenes per shard")
     parser.add_argument("--views_per_scene", type=int)
-    parser.add_argument("--objects", type=int, help="objects per scene (seen split)")
+    parser.add_argument("--objects", type=int, help="objects per scene")
     parser.add_argument("--regions_per_view", type=int)
-    parser.add_argument("--workers", type=int, default=1, help="local processes (spawn), one shard each")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="local processes (spawn): one object each to annotate, then one shard each")
+    parser.add_argument("--ray_address", help="run on this Ray cluster instead (optional extra: ray)")
     parser.add_argument("--no_progress", action="store_true")
     args = parser.parse_args(argv)
     try:
@@ -28,7 +30,12 @@ def main(argv=None) -> None:
                              regions_per_view=args.regions_per_view)
     except ValueError as e:
         raise SystemExit(f"error: {e}") from e
-    run(config, args.out, workers=args.workers, show_progress=not args.no_progress)
+    if args.workers < 1:
+        raise SystemExit(f"error: --workers must be >= 1, got {args.workers}")
+    try:
+        run(config, args.out, workers=args.workers, show_progress=not args.no_progress, ray_address=args.ray_address)
+    except RayNotInstalled as e:
+        raise SystemExit(f"error: {e}") from e
 
 
 if __name__ == "__main__":

@@ -301,14 +301,20 @@ def cache_key(name: str, mesh: trimesh.Trimesh, config: AnnotationConfig) -> str
     return h.hexdigest()[:20]
 
 
+def cache_file(model, config: AnnotationConfig, cache_dir: str | os.PathLike | None = None) -> Path:
+    """Where `annotate_object` keeps the annotation of `model` under `config`."""
+    folder = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    return folder / f"{model.name.replace('/', '__')}-{cache_key(model.name, model.visual_mesh, config)}.npz"
+
+
 def annotate_object(model, config: AnnotationConfig | None = None,
                     cache_dir: str | os.PathLike | None = None) -> ObjectGrasps:
     """Grasps of a station ObjectModel (its visual mesh, frame O), seeded by zlib.crc32 of its name and cached as
     ``<cache_dir>/<name with / as __>-<key>.npz`` (cache_dir: `default_cache_dir()` when None, created on
     demand); a cached file is read back instead of annotating again."""
     config = config or AnnotationConfig()
-    folder = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    file = folder / f"{model.name.replace('/', '__')}-{cache_key(model.name, model.visual_mesh, config)}.npz"
+    file = cache_file(model, config, cache_dir)
+    folder = file.parent
     if file.exists():
         try:
             return ObjectGrasps.load(file)

@@ -308,16 +308,65 @@ def _prepare_out(config: DatagenConfig, out: Path) -> None:
         os.replace(tmp, file)
 
 
-def run(config: DatagenConfig, out: str | os.PathLike, workers: int = 1, show_progress: bool = True) -> list[dict]:
-    """Generates the missing shards of `config` into `out`; returns the manifest records written this run."""
+def scene_object_names(config: DatagenConfig, scene: int) -> list[str]:
+    """The library names of the objects scene `scene` pours (without settling or rendering it)."""
+    from station.scene import choose_objects
+
+    scenario = scenario_for(config, scene)
+    return [o.name for o in choose_objects(scenario.objects, scenario.seed)]
+
+
+def _annotate_task(args) -> dict:
+    name, annotation, cache_dir = args
+    from flexlog.data.annotate import annotate_object
+    from station.objects.library import make_object
+
+    start = time.perf_counter()
+    try:
+        annotate_object(make_object(name), annotation, cache_dir=cache_dir)
+        error = ""
+    except Exception as e:  # recorded: the scenes with this object fail with their own reason
+        error = f"{type(e).__name__}: {e}"
+    return {"name": name, "seconds": round(time.perf_counter() - start, 3), "error": error}
+
+
+def annotate_objects(config: DatagenConfig, names: list[str], workers: int = 1, show_progress: bool = True) -> dict:
+    """Annotates each object of `names` into the annotation cache (cached ones are read, not redone), spread over
+    `workers` processes. Returns {"objects", "seconds", "failed": [{"name", "error"}]}."""
+    from tqdm import tqdm
+
+    names = list(dict.fromkeys(names))
+    jobs = [(n, config.annotation, config.cache_dir or None) for n in names]
+    start = time.perf_counter()
+    results = []
+    with tqdm(total=len(jobs), unit="object", desc="annotation", disable=not show_progress) as bar:
+        if workers <= 1 or len(jobs) <= 1:
+            for job in jobs:
+                results.append(_annotate_task(job))
+                bar.update(1)
+        else:
+            with multiprocessing.get_context("spawn").Pool(workers) as pool:
+                for r in pool.imap_unordered(_annotate_task, jobs):
+                    results.append(r)
+                    bar.update(1)
+    return {"objects": len(names), "seconds": round(time.perf_counter() - start, 3),
+            "failed": [{"name": r["name"], "error": r["error"]} for r in results if r["error"]]}
+
+
+def run(config: DatagenConfig, out: str | os.PathLike, workers: int = 1, show_progress: bool = True,
+        ray_address: str | None = None) -> list[dict]:
+    """Generates the missing shards of `config` into `out`; returns the manifest records written this run.
+
+    First every object the missing scenes pour is annotated (cached per object, spread over the workers), then
+    the scenes are settled, rendered and labelled shard by shard. `ray_address`: run both on a Ray cluster
+    instead; its nodes need no shared disk (annotations and shards travel through Ray)."""
     from tqdm import tqdm
 
     out = Path(out)
     _prepare_out(config, out)
     todo = [i for i in range(config.n_shards) if not shard_done(shard_path(out, i))]
     skipped = config.n_shards - len(todo)
-    n_scenes = sum(len(config.shard_scenes(i)) for i in todo)
-    bar = tqdm(total=n_scenes, unit="scene", disable=not show_progress)
+    names = {i: sorted({n for s in config.shard_scenes(i) for n in scene_object_names(config, s)}) for i in todo}
     records = []
     start = time.perf_counter()
 
@@ -326,23 +375,112 @@ def run(config: DatagenConfig, out: str | os.PathLike, workers: int = 1, show_pr
         with open(out / "manifest.jsonl", "a") as f:
             f.write(json.dumps(record) + "\n")
 
-    try:
-        if workers <= 1:
-            for i in todo:
-                finished(generate_shard(config, out, i, progress=lambda: bar.update(1)))
-        else:
-            text = yaml_dump_typed(config)
-            ctx = multiprocessing.get_context("spawn")
-            with ctx.Pool(workers) as pool:
-                for record in pool.imap_unordered(_worker, [(text, str(out), i) for i in todo]):
-                    finished(record)
-                    bar.update(record["scenes"][1] - record["scenes"][0])
-    finally:
-        bar.close()
+    if ray_address:
+        annotation = _run_ray(config, out, todo, names, ray_address, finished, show_progress)
+    else:
+        annotation = annotate_objects(config, [n for i in todo for n in names[i]], workers, show_progress)
+        n_scenes = sum(len(config.shard_scenes(i)) for i in todo)
+        bar = tqdm(total=n_scenes, unit="scene", disable=not show_progress)
+        try:
+            if workers <= 1:
+                for i in todo:
+                    finished(generate_shard(config, out, i, progress=lambda: bar.update(1)))
+            else:
+                text = yaml_dump_typed(config)
+                ctx = multiprocessing.get_context("spawn")
+                with ctx.Pool(workers) as pool:
+                    for record in pool.imap_unordered(_worker, [(text, str(out), i) for i in todo]):
+                        finished(record)
+                        bar.update(record["scenes"][1] - record["scenes"][0])
+        finally:
+            bar.close()
     seconds = time.perf_counter() - start
     regions = sum(r["regions"] for r in records)
     n_failed = sum(len(r["failed"]) for r in records)
     rate = regions / seconds * 3600 if seconds > 0 else 0.0
-    print(f"{len(records)} shards written, {skipped} skipped, {regions} regions, {n_failed} failed scenes, "
-          f"{seconds:.1f} s, {rate:.0f} regions/hour")
+    print(f"{annotation['objects']} objects annotated or read in {annotation['seconds']:.1f} s "
+          f"({len(annotation['failed'])} failed); {len(records)} shards written, {skipped} skipped, {regions} "
+          f"regions, {n_failed} failed scenes, {seconds:.1f} s, {rate:.0f} regions/hour")
+    for f in annotation["failed"]:
+        print(f"annotation failed: {f['name']}: {f['error']}")
     return records
+
+
+class RayNotInstalled(RuntimeError):
+    """`ray_address` was given but Ray is not installed."""
+
+
+def _run_ray(config: DatagenConfig, out: Path, todo: list[int], names: dict[int, list[str]], address: str,
+             finished, show_progress: bool) -> dict:
+    """Both phases of `run` on a Ray cluster: objects missing from the local annotation cache are annotated on the
+    nodes and written here; each shard task gets its objects' annotations and returns the shard file's bytes."""
+    try:
+        import ray
+    except ImportError as e:
+        raise RayNotInstalled("--ray_address needs Ray: pip install -e '.[ray]' (an optional extra)") from e
+    import tempfile
+
+    from tqdm import tqdm
+
+    from flexlog.data.annotate import annotate_object, cache_file
+    from station.objects.library import make_object
+
+    ray.init(address=address)
+    cache = Path(config.cache_dir) if config.cache_dir else None
+
+    @ray.remote(num_cpus=1)
+    def annotate_remote(name, annotation):
+        with tempfile.TemporaryDirectory() as tmp:
+            try:
+                model = make_object(name)
+                annotate_object(model, annotation, cache_dir=tmp)
+                return name, cache_file(model, annotation, tmp).read_bytes(), ""
+            except Exception as e:  # recorded; the scenes with this object fail with their own reason
+                return name, None, f"{type(e).__name__}: {e}"
+
+    @ray.remote(num_cpus=1)
+    def shard_remote(config, shard, file_names, *blobs):
+        with tempfile.TemporaryDirectory() as tmp:
+            folder = Path(tmp) / "grasps"
+            folder.mkdir()
+            for file_name, blob in zip(file_names, blobs, strict=True):
+                (folder / file_name).write_bytes(blob)
+            record = generate_shard(dataclasses.replace(config, cache_dir=str(folder)), Path(tmp), shard)
+            return record, shard_path(Path(tmp), shard).read_bytes()
+
+    start = time.perf_counter()
+    files = {n: cache_file(make_object(n), config.annotation, cache) for n in {n for i in todo for n in names[i]}}
+    missing = [n for n, f in files.items() if not f.exists()]
+    failed = []
+    pending = [annotate_remote.remote(n, config.annotation) for n in missing]
+    with tqdm(total=len(pending), unit="object", desc="annotation", disable=not show_progress) as bar:
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            name, blob, error = ray.get(ready[0])
+            if error:
+                failed.append({"name": name, "error": error})
+            else:
+                _write_atomically(files[name], blob)
+            bar.update(1)
+    annotation = {"objects": len(files), "seconds": round(time.perf_counter() - start, 3), "failed": failed}
+    refs = {n: ray.put(f.read_bytes()) for n, f in files.items() if f.exists()}
+    pending = [shard_remote.remote(config, i, [files[n].name for n in names[i] if n in refs],
+                                   *[refs[n] for n in names[i] if n in refs]) for i in todo]
+    with tqdm(total=len(pending), unit="shard", disable=not show_progress) as bar:
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            record, blob = ray.get(ready[0])
+            _write_atomically(shard_path(out, record["shard"]), blob)
+            finished(record)
+            bar.update(1)
+    return annotation
+
+
+def _write_atomically(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
