@@ -425,7 +425,8 @@ def _run_ray(config: DatagenConfig, out: Path, todo: list[int], names: dict[int,
     from flexlog.data.annotate import annotate_object, cache_file
     from station.objects.library import make_object
 
-    ray.init(address=address)
+    if not ray.is_initialized():  # a caller may already be connected (a notebook, a test)
+        ray.init(address=address)
     cache = Path(config.cache_dir) if config.cache_dir else None
 
     @ray.remote(num_cpus=1)
