@@ -422,7 +422,7 @@ def _run_ray(config: DatagenConfig, out: Path, todo: list[int], names: dict[int,
 
     from tqdm import tqdm
 
-    from flexlog.data.annotate import annotate_object, cache_file
+    from flexlog.data.annotate import cache_file
     from station.objects.library import make_object
 
     if not ray.is_initialized():  # a caller may already be connected (a notebook, a test)
@@ -432,12 +432,9 @@ def _run_ray(config: DatagenConfig, out: Path, todo: list[int], names: dict[int,
     @ray.remote(num_cpus=1)
     def annotate_remote(name, annotation):
         with tempfile.TemporaryDirectory() as tmp:
-            try:
-                model = make_object(name)
-                annotate_object(model, annotation, cache_dir=tmp)
-                return name, cache_file(model, annotation, tmp).read_bytes(), ""
-            except Exception as e:  # recorded; the scenes with this object fail with their own reason
-                return name, None, f"{type(e).__name__}: {e}"
+            result = _annotate_task((name, annotation, tmp))
+            blob = None if result["error"] else cache_file(make_object(name), annotation, tmp).read_bytes()
+            return name, blob, result["error"]
 
     @ray.remote(num_cpus=1)
     def shard_remote(config, shard, file_names, *blobs):
