@@ -89,3 +89,21 @@ def test_a_missing_data_package_says_what_to_install():
         package_folder("no_such_package_xyz", "data", "no-such-package==1.0", corpus.CorpusError)
     with pytest.raises(corpus.CorpusError, match="has no missing_folder folder"):
         package_folder("pybullet_data", "missing_folder", corpus.PYBULLET, corpus.CorpusError)
+
+
+def test_smaller_corpora_are_nested_subsets_drawn_by_the_data():
+    from flexlog.data.generate import DatagenConfig, scenario_for
+
+    small, large = corpus.corpus_subset(50), corpus.corpus_subset(400)
+    assert len(set(small)) == 50 and small == large[:50]
+    assert {corpus.parse_name(n)[0] for n in large} >= {"urdf", "box", "superquadric", "revolved"}
+    config = DatagenConfig(split="corpus", corpus_shapes=50)
+    drawn = [n for s in range(1, 10) for n in scenario_for(config, s).objects.names]
+    assert len(drawn) == 9 * config.objects and set(drawn) <= set(small)
+    assert scenario_for(config, 0).objects.names == []  # validation scenes keep all of corpus_val
+    assert scenario_for(config, 3).objects.names == scenario_for(config, 3).objects.names
+    assert scenario_for(DatagenConfig(split="corpus"), 3).objects.names == []
+    with pytest.raises(corpus.CorpusError, match="subset size"):
+        corpus.corpus_subset(10_000)
+    with pytest.raises(ValueError, match="split 'corpus' only"):
+        DatagenConfig(corpus_shapes=50)

@@ -73,6 +73,8 @@ class DatagenConfig:
     % val_every == 0 are validation scenes (the trainer's `val_every` must match);
     clutter_mix: 'alternate' (even scenes cluttered, odd arranged), 'random' (seeded draw), or a single mode;
     regions_per_view: k of `make_samples`; region_radius: metres; settle_time: clutter settling (s);
+    corpus_shapes: with split 'corpus', the training scenes draw from this many of its training shapes
+    (`station.objects.corpus.corpus_subset`; 0 = all), to measure how AP grows with the corpus;
     cache_dir: annotation cache ('' = the default)."""
 
     seed: int = 0
@@ -86,6 +88,7 @@ class DatagenConfig:
     settle_time: float = 1.5
     regions_per_view: int = 128
     region_radius: float = 0.06
+    corpus_shapes: int = 0
     camera: CameraCap = field(default_factory=CameraCap)
     annotation: AnnotationConfig = field(default_factory=AnnotationConfig)
     cache_dir: str = ""
@@ -105,6 +108,9 @@ class DatagenConfig:
         _check(1 <= self.regions_per_view <= 4096, f"regions_per_view must be in [1, 4096], got "
                f"{self.regions_per_view}")
         _check(0.01 <= self.region_radius <= 0.3, f"region_radius must be in [0.01, 0.3] m, got {self.region_radius}")
+        _check(self.corpus_shapes >= 0, f"corpus_shapes must be >= 0 (0 = all), got {self.corpus_shapes}")
+        _check(self.corpus_shapes == 0 or self.split == "corpus",
+               f"corpus_shapes applies to split 'corpus' only, got split {self.split!r}")
 
     @property
     def n_shards(self) -> int:
@@ -180,10 +186,17 @@ def scenario_for(config: DatagenConfig, scene: int):
     from station.scenario import Scenario
 
     base = Scenario()
+    split = scene_split(config, scene)
+    names: list[str] = []
+    if config.corpus_shapes and split == "corpus":
+        from station.objects.corpus import corpus_subset
+
+        pool = corpus_subset(config.corpus_shapes)
+        rng = np.random.default_rng([scene_seed(config.seed, scene), 1])
+        names = [pool[i] for i in rng.choice(len(pool), size=config.objects, replace=config.objects > len(pool))]
     return dataclasses.replace(
         base, seed=scene_seed(config.seed, scene),
-        objects=dataclasses.replace(base.objects, split=scene_split(config, scene), count=config.objects,
-                                    names=[]),
+        objects=dataclasses.replace(base.objects, split=split, count=config.objects, names=names),
         clutter=dataclasses.replace(base.clutter, mode=clutter_mode(config, scene), settle_time=config.settle_time))
 
 

@@ -118,6 +118,16 @@ def corpus_names(split: str = "corpus") -> list[str]:
             if (i % VAL_EVERY == 0) == val and not (source == "urdf" and i in URDF_EXCLUDED)]
 
 
+def corpus_subset(n: int) -> list[str]:
+    """The first `n` training shapes in one fixed shuffled order, so a smaller corpus is a subset of every larger
+    one and mixes the sources in proportion."""
+    names = corpus_names("corpus")
+    if not 1 <= n <= len(names):
+        raise CorpusError(f"corpus subset size must be in [1, {len(names)}] (the training shapes), got {n}")
+    order = np.random.default_rng(20261222).permutation(len(names))
+    return [names[i] for i in order[:n]]
+
+
 def parse_name(name: str) -> tuple[str, int]:
     """(source, index) of a corpus name; CorpusError naming what is wrong otherwise."""
     if not isinstance(name, str) or not name.startswith("corpus/"):
