@@ -22,15 +22,24 @@ class DecodeConfig:
     top_anchors: int = 20
     max_gamma: float = np.pi / 3
     min_score: float = 0.0
-    # Decoded grasps get a finger depth of 1 cm and 2 cm more width than predicted, from the 20 best anchors of
-    # each region. Chosen on 16 tuning scenes (8 seen, 8 novel; seeds 2000000-2000007, apart from the benchmark's
-    # and the training data's) with the stage-1 weights: GraspNet AP 53.8 / 34.2 against 47.5 / 29.8 for the 10
-    # best anchors and +1 cm (2 cm depth: far lower; 1.5 cm: +0.9 seen, -7.8 novel; +3 cm or 30 anchors: no
-    # better). See docs/benchmarks.md, "Grasp detection".
-    depth: float = 0.01
+    # Decoded grasps get the finger depth the model learned (`LoGConfig.grasp_depth`); `depth` > 0 overrides it,
+    # and `fallback_depth` serves a model trained on labels of several depths. 2 cm more width than predicted,
+    # from the 20 best anchors of each region: tuned on held-out tuning scenes (docs/decisions.md).
+    depth: float = 0.0
+    fallback_depth: float = 0.01
     max_width: float = 0.085  # the 2F-85's stroke
     min_width: float = 0.005
     width_margin: float = 0.02  # m added to every predicted width (more clearance for the fingers)
+
+    def __post_init__(self):
+        if not (0 <= self.depth <= 0.05 and 0 < self.fallback_depth <= 0.05):
+            raise ValueError(f"DecodeConfig: depth must be in [0, 0.05] m (0 = the model's) and fallback_depth in "
+                             f"(0, 0.05] m, got {self.depth} and {self.fallback_depth}")
+
+
+def grasp_depth(model_config: LoGConfig, config: DecodeConfig) -> float:
+    """The finger depth decoded grasps get (m): the override, else the model's learned depth, else the fallback."""
+    return float(config.depth or model_config.grasp_depth or config.fallback_depth)
 
 
 def decode(output: LoGOutput, centres_C: np.ndarray, R_CL: np.ndarray, region_ids: np.ndarray,
@@ -70,5 +79,5 @@ def decode(output: LoGOutput, centres_C: np.ndarray, R_CL: np.ndarray, region_id
     R_CG = R_CL_g @ R_LG
     t_CG = np.asarray(centres_C)[region] + np.einsum("kij,kj->ki", R_CL_g, offsets[region, anchor])
     w = np.clip(width[region] + config.width_margin, config.min_width, config.max_width)
-    return GraspSet(R_CG, t_CG, w, np.full(len(region), config.depth), score=score,
+    return GraspSet(R_CG, t_CG, w, np.full(len(region), grasp_depth(model_config, config)), score=score,
                     region_id=np.asarray(region_ids)[region], frame="C")

@@ -58,6 +58,8 @@ class LoGConfig:
     (prefixes of the FPS order; strictly decreasing). k: neighbours per stage centre. head_hidden / dropout: the
     heads' hidden width and dropout. theta_bins: in-plane angle bins over [-pi/2, pi/2). n_gamma / n_beta: anchors
     per angle. max_offset: offset box half-size (m). width_ref: width scale of `width_log = log(w / width_ref)` (m).
+    grasp_depth: the finger depth of the grasps it learned (m; set by training from labels of one depth), which
+    decoding gives its grasps; 0 = not one depth (decoded at `DecodeConfig`'s fallback).
     stage_points is a list (Drake's YAML loader has no tuples); tuples are accepted and stored as lists.
     """
 
@@ -74,6 +76,7 @@ class LoGConfig:
     n_beta: int = 7
     max_offset: float = 0.02
     width_ref: float = 0.06
+    grasp_depth: float = 0.0
 
     def __post_init__(self):
         if isinstance(self.stage_points, list | tuple):
@@ -89,6 +92,8 @@ class LoGConfig:
                 fail(name, "an integer >= 1")
         if not _is_int(self.blocks) or self.blocks < 0:
             fail("blocks", "an integer >= 0")
+        if not 0 <= self.grasp_depth <= 0.05:
+            fail("grasp_depth", "in [0, 0.05] m (0 = not one depth)")
         if self.encoder not in ENCODERS:
             fail("encoder", f"one of {list(ENCODERS)}")
         stages = self.stage_points

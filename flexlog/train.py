@@ -180,16 +180,26 @@ class TrainingData:
     def split(self, val_every: int, view_level: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """(train, validation) indices of regions (or views): validation = scene % val_every == 0. Data of the
         corpus, whose validation scenes hold the validation shapes, must be split at its own `val_every`."""
-        import yaml
-
-        datagen = yaml.safe_load(self.config_text) if self.config_text else None
-        if isinstance(datagen, dict) and datagen.get("split") == "corpus":
+        datagen = self.datagen()
+        if datagen.get("split") == "corpus":
             data_every = int(datagen.get("val_every", 10))
             _check(val_every == data_every, f"{self.folder}: the data's validation scenes (held-out shapes) are "
                    f"those of index % {data_every} == 0, but val_every is {val_every}; set val_every: {data_every}")
         scene = self.arrays["view_scene" if view_level else "scene"]
         val = scene % val_every == 0
         return np.flatnonzero(~val), np.flatnonzero(val)
+
+    def datagen(self) -> dict:
+        """The data's generation config as plain YAML data ({} when the folder has none)."""
+        import yaml
+
+        datagen = yaml.safe_load(self.config_text) if self.config_text else None
+        return datagen if isinstance(datagen, dict) else {}
+
+    def label_depth(self) -> float:
+        """The finger depth of the data's labels when they have one (m), else 0."""
+        depths = (self.datagen().get("annotation") or {}).get("depths") or []
+        return float(depths[0]) if len(set(depths)) == 1 else 0.0
 
     def describe(self) -> dict:
         a = self.arrays
@@ -393,11 +403,12 @@ def train_log(config: TrainConfig, data: TrainingData, out: Path, show_progress:
         train_idx = np.sort(np.random.default_rng([config.seed, 5]).choice(train_idx, cfg.max_train_regions,
                                                                             replace=False))
     torch.manual_seed(config.seed)
-    model = LocalGraspModel(dataclasses.replace(cfg.model))
+    model = LocalGraspModel(dataclasses.replace(cfg.model, grasp_depth=cfg.model.grasp_depth or data.label_depth()))
     init_record = None
     if cfg.init:
         start, start_extra = load_log(cfg.init)
-        _check(start.config == model.config, f"log.init {cfg.init}: its model config {start.config} differs from "
+        same = dataclasses.replace(start.config, grasp_depth=model.config.grasp_depth) == model.config
+        _check(same, f"log.init {cfg.init}: its model config {start.config} differs from "
                f"log.model {model.config}")
         model.load_state_dict(start.state_dict())  # weights and anchors
         init_record = init_provenance(cfg.init, start_extra)

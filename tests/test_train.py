@@ -1,5 +1,7 @@
 """Training (flexlog.train) on a small synthetic data folder made by the real sample code (no rendering)."""
 
+import dataclasses
+import shutil
 from types import SimpleNamespace
 
 import numpy as np
@@ -234,3 +236,24 @@ def test_fine_tuning_starts_from_the_checkpoint(data, tmp_path):
     other = TINY.replace("width: 8", "width: 16").replace("shift_epochs: 1,", f"shift_epochs: 0, init: {first},")
     with pytest.raises(ValueError, match="differs from log.model"):
         train.run(train.load_config(text=other), data, tmp_path / "other", what="log", show_progress=False)
+
+
+def test_the_model_learns_the_label_depth_and_decodes_at_it(data, tmp_path):
+    from flexlog.decode import DecodeConfig, grasp_depth
+
+    d = train.TrainingData(data)
+    d.config_text = "annotation:\n  depths: [0.015]\n"
+    assert d.label_depth() == 0.015
+    d.config_text = "annotation:\n  depths: [0.01, 0.02]\n"
+    assert d.label_depth() == 0.0
+    one_depth = tmp_path / "data"
+    shutil.copytree(data, one_depth)
+    (one_depth / "config.yaml").write_text("annotation:\n  depths: [0.015]\n")
+    path = train.run(train.load_config(text=TINY), one_depth, tmp_path / "run", what="log", show_progress=False)["log"]
+    model, _ = load_log(path)
+    assert model.config.grasp_depth == 0.015
+    assert grasp_depth(model.config, DecodeConfig()) == 0.015
+    assert grasp_depth(model.config, DecodeConfig(depth=0.02)) == 0.02
+    assert grasp_depth(dataclasses.replace(model.config, grasp_depth=0.0), DecodeConfig()) == 0.01
+    with pytest.raises(ValueError, match="depth must be in"):
+        DecodeConfig(depth=-0.01)
