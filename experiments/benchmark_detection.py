@@ -15,7 +15,9 @@ from the label image on one visible object per scene (chosen by the seed). Repor
 per-stage split. Scenes use seeds `--seed_offset + i`, kept apart from the seeds training data uses (`python -m
 flexlog.data` derives 31-bit scene seeds from its base seed; `check_held_out` verifies none of them is a benchmark
 seed). Without checkpoints, FlexLoG runs the shipped weights (flexlog/weights). A scene that fails is recorded with
-its error and the run goes on. Writes report.json and report.md to `--out`.
+its error and the run goes on. Each scene's record is appended to `--out`/scenes.jsonl as it finishes, so
+`--resume` goes on where a run stopped. Writes report.json and report.md (AP with its 95 % interval over scenes, and
+FlexLoG-heatmap minus the baseline scene by scene) to `--out`.
 """
 
 import argparse
@@ -23,7 +25,7 @@ import dataclasses
 import json
 import time
 import traceback
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +34,7 @@ import torch
 from experiments.pipeline import station_workspace, torch_threads
 from flexlog.baselines.antipodal import AntipodalConfig, AntipodalDetector
 from flexlog.detector import SHIPPED_HEATMAP, SHIPPED_LOG, FlexLoG
-from flexlog.evaluation import SceneObjects, evaluate_physical, evaluate_scene, scene_point_cloud, summarize, toap
+from flexlog.evaluation import SceneObjects, evaluate_physical, evaluate_scene, scene_point_cloud, toap
 from flexlog.geometry import Intrinsics
 from flexlog.guidance import Heatmap, Mask, Uniform
 from station.clutter import resolve_clutter
@@ -52,17 +54,6 @@ class DetectorEntry:
     toap: bool = True  # also run mask guidance for TOAP (off for a second guidance of the same detector)
     torch_threads: int = 2  # torch's intra-op threads while this detector runs (experiments.pipeline.torch_threads)
     config: object = None  # the detector's config, whose `workspace` follows each scene's clutter region
-
-
-@dataclass
-class Tally:
-    ap: list = field(default_factory=list)
-    physical: list = field(default_factory=list)
-    toap: list = field(default_factory=list)
-    seconds: list = field(default_factory=list)
-    stages: list = field(default_factory=list)
-    counts: list = field(default_factory=list)
-    errors: list = field(default_factory=list)
 
 
 DETECTORS = ("uniform", "heatmap", "antipodal")
@@ -141,9 +132,148 @@ def scene_objects(view: RenderedView) -> SceneObjects:
                         table_pose=X_WT, table_size=(2 * TABLE_HALF_XY[0], 2 * TABLE_HALF_XY[1], 0.05))
 
 
+RECORDS = "scenes.jsonl"
+RECORDS_VERSION = 1
+
+
+def open_records(path: Path, settings: dict, resume: bool, overwrite: bool) -> dict[tuple[str, int], dict]:
+    """The finished scene records of an earlier run with the same `settings`, keyed by (split, seed); {} for a
+    new run. The first line of the file holds the settings. A torn last line (a crash mid-write) is dropped."""
+    if not path.exists() or overwrite:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({"version": RECORDS_VERSION, "settings": settings}) + "\n")
+        return {}
+    if not resume:
+        raise ValueError(f"{path} holds an earlier run: pass --resume to go on with it, --overwrite to start again, "
+                         "or another --out")
+    lines = path.read_text().split("\n")
+    try:
+        header = json.loads(lines[0])
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: line 1 is not the run's settings ({e})") from e
+    if header.get("version") != RECORDS_VERSION or header.get("settings") != settings:
+        old = header.get("settings") or {}
+        keys = sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))
+        raise ValueError(f"{path} was written with other settings (differing: {keys or ['version']}); "
+                         "use --overwrite or another --out")
+    records, body = {}, [line for line in lines[1:] if line.strip()]
+    for n, line in enumerate(body, start=2):
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            if n - 2 == len(body) - 1:  # the last line: torn by a crash, rerun that scene
+                print(f"{path}: dropping a torn last line (line {n}); its scene runs again", flush=True)
+                path.write_text("\n".join(lines[:1] + body[:-1]) + "\n")
+                break
+            raise ValueError(f"{path}: line {n} is not valid JSON; the file is corrupt") from None
+        records[(record["split"], record["seed"])] = record
+    return records
+
+
+def score_scene(detectors: list[DetectorEntry], split: str, seed: int, objects: int) -> dict:
+    """One scene's record: every detector's AP (GraspNet's, with its AP at each mu), physical AP, TOAP, time, stage
+    times and grasp count, or its error."""
+    record = {"split": split, "seed": seed, "detectors": {}}
+    try:
+        scenario = load_scenario("demo", text=f"seed: {seed}\nobjects: {{split: {split}, count: {objects}}}")
+        scene = scene_for(scenario)
+        view = render_scene(scenario, scene)[0]
+        # The workspace follows the region the objects were poured into (as in the trials' pipeline).
+        box = station_workspace(resolve_clutter(scenario, scene.models()))
+    except Exception as e:  # a scene that cannot be made is recorded for every detector
+        return {**record, "error": f"scene: {e!r}"}
+    intrinsics = Intrinsics.from_matrix(view.K, view.depth.shape[1], view.depth.shape[0])
+    X_CW = np.linalg.inv(view.X_WC)
+    truth = scene_objects(view).transformed(X_CW, "C")  # GraspNet judges in the camera frame
+    cloud = scene_point_cloud(truth, seed=seed)
+    visible = view.visible_objects()
+    target = visible[np.random.default_rng(seed).integers(len(visible))] if visible else None
+    for d in detectors:
+        if d.config is not None:
+            d.config.workspace = list(box)
+        try:
+            torch.set_num_threads(d.torch_threads)
+            start = time.perf_counter()
+            grasps = d.run(view.depth, intrinsics, d.guidance, view.X_WC, seed)
+            seconds = time.perf_counter() - start
+            stages = {k: float(v) for k, v in d.timings().items()}
+            grasps = grasps.transformed(X_CW, "C")
+            result = evaluate_scene(grasps, truth)
+            entry = {"ap": float(result.ap), "ap_mu": {f"{m:g}": float(v) for m, v in result.ap_mu.items()},
+                     "physical": float(evaluate_physical(grasps, truth, cloud=cloud).ap), "toap": None,
+                     "seconds": seconds, "stages": stages, "count": len(grasps)}
+            if target is not None and d.toap:
+                torch.set_num_threads(torch_threads("mask"))
+                mask = Mask(view.label == target.label)
+                target_grasps = d.run(view.depth, intrinsics, mask, view.X_WC, seed).transformed(X_CW, "C")
+                entry["toap"] = float(toap(target_grasps, truth, target.label, cloud=cloud))
+        except Exception as e:
+            entry = {"error": f"{e!r}\n{traceback.format_exc(limit=3)}"}
+        record["detectors"][d.name] = entry
+    return record
+
+
+def _mean(values: list[float]) -> float | None:
+    return float(np.mean(values)) if values else None
+
+
+def _half_width(values: list[float]) -> float | None:
+    """The half-width of the 95 % interval of the mean (normal approximation over scenes)."""
+    return float(1.96 * np.std(values, ddof=1) / np.sqrt(len(values))) if len(values) >= 2 else None
+
+
+def summarize_records(records: list[dict], names: list[str], splits: list[str]) -> tuple[list[dict], list[dict]]:
+    """(rows: one per detector and split, with AP and its 95 % interval (points); paired: FlexLoG-heatmap minus the
+    baseline, scene by scene, per split)."""
+    rows = []
+    for name in names:
+        for split in splits:
+            entries, errors = [], []
+            for r in records:
+                if r["split"] != split:
+                    continue
+                e = r.get("detectors", {}).get(name) if "error" not in r else {"error": r["error"]}
+                if e is None:
+                    continue
+                if "error" in e:
+                    errors.append(f"seed {r['seed']}: {e['error']}")
+                else:
+                    entries.append(e)
+            ap = [100 * e["ap"] for e in entries]
+            stage_names = sorted({k for e in entries for k in e["stages"]})
+            seconds = [e["seconds"] for e in entries]
+            rows.append({
+                "detector": name, "split": split, "scenes": len(entries), "AP": _mean(ap), "AP_ci95": _half_width(ap),
+                **{f"AP{m}": _mean([100 * e["ap_mu"][m] for e in entries if m in e["ap_mu"]]) for m in ("0.8", "0.4")},
+                "physical_AP": _mean([100 * e["physical"] for e in entries]),
+                "TOAP": _mean([100 * e["toap"] for e in entries if e["toap"] is not None]),
+                "detections_per_s": 1.0 / float(np.median(seconds)) if seconds else None,
+                "grasps_per_scene": _mean([e["count"] for e in entries]) or 0.0,
+                "stage_ms": {k: 1e3 * float(np.median([e["stages"].get(k, 0.0) for e in entries]))
+                             for k in stage_names},
+                "errors": errors})
+    paired = []
+    for split in splits:
+        diffs = []
+        for r in records:
+            d = r.get("detectors", {})
+            a, b = d.get("FlexLoG-heatmap", {}), d.get("antipodal", {})
+            if r["split"] == split and "ap" in a and "ap" in b:
+                diffs.append(100 * (a["ap"] - b["ap"]))
+        if diffs:
+            paired.append({"split": split, "scenes": len(diffs), "difference": _mean(diffs),
+                           "ci95": _half_width(diffs)})
+    return rows, paired
+
+
+def _fmt(value: float | None, digits: int = 1) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
 def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: int, log_checkpoint: Path | None,
         heatmap_checkpoint: Path | None, k_regions: int, detectors: tuple[str, ...] = DETECTORS,
-        variants: list[tuple[str, Path]] | None = None, decode_depths: list[float] | None = None) -> dict:
+        variants: list[tuple[str, Path]] | None = None, decode_depths: list[float] | None = None,
+        resume: bool = False, overwrite: bool = False) -> dict:
     workspace = station_workspace(load_scenario("demo"))
     detectors, weights = make_detectors(log_checkpoint, heatmap_checkpoint, k_regions, workspace, detectors, variants,
                                         decode_depths)
@@ -152,77 +282,43 @@ def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: in
     sentences = [check_held_out(path, range(seed_offset, seed_offset + scenes))
                  for path in [log_checkpoint or SHIPPED_LOG] + [p for _, p in variants or []]]
     held_out = "; ".join(dict.fromkeys(sentences))  # each distinct sentence once
-    tallies = {(d.name, s): Tally() for d in detectors for s in splits}
+    names = [d.name for d in detectors]
+    settings = {"weights": weights, "detectors": names, "objects": objects, "k_regions": k_regions}
+    path = out / RECORDS
+    done = open_records(path, settings, resume, overwrite)
+    if done:
+        print(f"resuming {path}: {len(done)} scenes done", flush=True)
+    records = []
     for split in splits:
         for i in range(scenes):
             seed = seed_offset + i
-            try:
-                scenario = load_scenario("demo", text=f"seed: {seed}\nobjects: {{split: {split}, count: {objects}}}")
-                scene = scene_for(scenario)
-                view = render_scene(scenario, scene)[0]
-                # The workspace follows the region the objects were poured into (as in the trials' pipeline).
-                box = station_workspace(resolve_clutter(scenario, scene.models()))
-            except Exception as e:  # a scene that cannot be made is recorded for every detector
-                for d in detectors:
-                    tallies[(d.name, split)].errors.append(f"seed {seed}: scene: {e!r}")
-                continue
-            intrinsics = Intrinsics.from_matrix(view.K, view.depth.shape[1], view.depth.shape[0])
-            X_CW = np.linalg.inv(view.X_WC)
-            truth = scene_objects(view).transformed(X_CW, "C")  # GraspNet judges in the camera frame
-            cloud = scene_point_cloud(truth, seed=seed)
-            visible = view.visible_objects()
-            target = visible[np.random.default_rng(seed).integers(len(visible))] if visible else None
-            for d in detectors:
-                if d.config is not None:
-                    d.config.workspace = list(box)
-                tally = tallies[(d.name, split)]
-                try:
-                    torch.set_num_threads(d.torch_threads)
-                    start = time.perf_counter()
-                    grasps = d.run(view.depth, intrinsics, d.guidance, view.X_WC, seed)
-                    tally.seconds.append(time.perf_counter() - start)
-                    tally.stages.append(dict(d.timings()))
-                    tally.counts.append(len(grasps))
-                    grasps = grasps.transformed(X_CW, "C")
-                    tally.ap.append(evaluate_scene(grasps, truth))
-                    tally.physical.append(evaluate_physical(grasps, truth, cloud=cloud))
-                    if target is not None and d.toap:
-                        torch.set_num_threads(torch_threads("mask"))
-                        mask = Mask(view.label == target.label)
-                        target_grasps = d.run(view.depth, intrinsics, mask, view.X_WC, seed).transformed(X_CW, "C")
-                        tally.toap.append(toap(target_grasps, truth, target.label, cloud=cloud))
-                except Exception as e:
-                    tally.errors.append(f"seed {seed}: {e!r}\n{traceback.format_exc(limit=3)}")
-            print(f"{split} scene {i + 1}/{scenes} done", flush=True)
-    rows = []
-    for (name, split), t in tallies.items():
-        s = summarize(t.ap) if t.ap else {"AP": float("nan"), "AP0.8": float("nan"), "AP0.4": float("nan")}
-        physical = summarize(t.physical)["AP"] if t.physical else float("nan")
-        stage_names = sorted({k for st in t.stages for k in st})
-        rows.append({
-            "detector": name, "split": split, "scenes": len(t.ap),
-            "AP": 100 * s["AP"], "AP0.8": 100 * s["AP0.8"], "AP0.4": 100 * s["AP0.4"],
-            "physical_AP": 100 * physical,
-            "TOAP": 100 * float(np.mean(t.toap)) if t.toap else float("nan"),
-            "detections_per_s": 1.0 / float(np.median(t.seconds)) if t.seconds else float("nan"),
-            "grasps_per_scene": float(np.mean(t.counts)) if t.counts else 0.0,
-            "stage_ms": {k: 1e3 * float(np.median([st.get(k, 0.0) for st in t.stages])) for k in stage_names},
-            "errors": t.errors,
-        })
+            record = done.get((split, seed))
+            if record is None:
+                record = score_scene(detectors, split, seed, objects)
+                with path.open("a") as f:
+                    f.write(json.dumps(record) + "\n")
+                print(f"{split} scene {i + 1}/{scenes} done", flush=True)
+            records.append(record)
+    rows, paired = summarize_records(records, names, splits)
     report = {"weights": weights, "held_out": held_out, "scenes_per_split": scenes, "objects_per_scene": objects,
-              "seeds": [seed_offset, seed_offset + scenes - 1], "k_regions": k_regions, "rows": rows}
-    out.mkdir(parents=True, exist_ok=True)
+              "seeds": [seed_offset, seed_offset + scenes - 1], "k_regions": k_regions, "rows": rows,
+              "paired_heatmap_minus_baseline": paired}
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     lines = ["# Detection benchmark", "", f"FlexLoG with {weights}; {scenes} held-out cluttered scenes per split, "
              f"{objects} objects each, seeds {seed_offset}..{seed_offset + scenes - 1}; K = {k_regions}; "
-             f"{held_out}.", "",
+             f"{held_out}. AP in points, +- the 95 % interval over scenes.", "",
              "| detector | split | AP | AP0.8 | AP0.4 | physical AP | TOAP | det/s | grasps | errors |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['detector']} | {r['split']} | {r['AP']:.1f} | {r['AP0.8']:.1f} | {r['AP0.4']:.1f} | "
-                     f"{r['physical_AP']:.1f} | "
-                     f"{r['TOAP']:.1f} | {r['detections_per_s']:.2f} | {r['grasps_per_scene']:.0f} | "
-                     f"{len(r['errors'])} |")
+        ci = f" +- {r['AP_ci95']:.1f}" if r["AP_ci95"] is not None else ""
+        lines.append(f"| {r['detector']} | {r['split']} | {_fmt(r['AP'])}{ci} | {_fmt(r['AP0.8'])} | "
+                     f"{_fmt(r['AP0.4'])} | {_fmt(r['physical_AP'])} | {_fmt(r['TOAP'])} | "
+                     f"{_fmt(r['detections_per_s'], 2)} | {r['grasps_per_scene']:.0f} | {len(r['errors'])} |")
+    if paired:
+        lines += ["", "FlexLoG-heatmap minus antipodal, GraspNet AP scene by scene (points, 95 % interval):", ""]
+        lines += [f"- {p['split']}: {p['difference']:+.1f}"
+                  + (f" +- {p['ci95']:.1f}" if p["ci95"] is not None else "") + f" ({p['scenes']} scenes)"
+                  for p in paired]
     lines += ["", "Median per-stage time (ms):", ""]
     for r in rows:
         stages = ", ".join(f"{k} {v:.1f}" for k, v in r["stage_ms"].items())
@@ -249,6 +345,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="also FlexLoG-heatmap with these LoG checkpoints (the model ablation)")
     parser.add_argument("--decode_depths", nargs="+", type=float, default=[], metavar="METRES",
                         help="also FlexLoG-heatmap with each of these decode depths (m), e.g. 0.01 0.02")
+    parser.add_argument("--resume", action="store_true", help="go on with the scenes.jsonl of an earlier run")
+    parser.add_argument("--overwrite", action="store_true", help="start again, discarding an earlier run's records")
     args = parser.parse_args(argv)
     variants = []
     for item in args.ablation:
@@ -259,13 +357,18 @@ def main(argv: list[str] | None = None) -> int:
     for path in [args.log_checkpoint, args.heatmap_checkpoint] + [p for _, p in variants]:
         if path is not None and not path.is_file():
             parser.error(f"checkpoint not found: {path}")
+    if args.resume and args.overwrite:
+        parser.error("--resume and --overwrite exclude each other")
+    if (args.out / RECORDS).exists() and not (args.resume or args.overwrite):
+        parser.error(f"{args.out / RECORDS} holds an earlier run: pass --resume, --overwrite or another --out")
     for depth in args.decode_depths:
         if not 0.0 <= depth <= 0.04:  # 0 to the 2F-85's usable finger length past the surface
             parser.error(f"--decode_depths takes depths in metres from 0 to 0.04, got {depth}")
     if not args.detectors and not variants and not args.decode_depths:
         parser.error("nothing to run: --detectors is empty and there is no --ablation or --decode_depths")
     run(args.out, args.scenes, args.objects, args.splits, args.seed_offset, args.log_checkpoint,
-        args.heatmap_checkpoint, args.k_regions, tuple(args.detectors), variants, args.decode_depths)
+        args.heatmap_checkpoint, args.k_regions, tuple(args.detectors), variants, args.decode_depths,
+        args.resume, args.overwrite)
     return 0
 
 

@@ -1,5 +1,7 @@
 """The shipped FlexLoG weights (flexlog/weights): they load, describe how they were made, and detect real grasps."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -74,3 +76,47 @@ def test_decode_depth_variants_differ_only_in_their_depth():
     assert [e.name for e in entries] == ["FlexLoG-heatmap [depth 1 cm]", "FlexLoG-heatmap [depth 2.5 cm]"]
     assert [e.config.decode.depth for e in entries] == [0.01, 0.025]
     assert entries[0].config.decode.width_margin == entries[1].config.decode.width_margin
+
+
+def _record(split, seed, heatmap_ap, baseline_ap):
+    entry = lambda ap: {"ap": ap, "ap_mu": {"0.8": ap, "0.4": ap / 2}, "physical": ap, "toap": None,  # noqa: E731
+                        "seconds": 0.1, "stages": {"total": 0.1}, "count": 5}
+    return {"split": split, "seed": seed,
+            "detectors": {"FlexLoG-heatmap": entry(heatmap_ap), "antipodal": entry(baseline_ap)}}
+
+
+def test_benchmark_records_resume_and_refuse_other_settings(tmp_path, capsys):
+    from experiments.benchmark_detection import main, open_records
+
+    path, settings = tmp_path / "scenes.jsonl", {"weights": "w", "detectors": ["a"]}
+    assert open_records(path, settings, resume=False, overwrite=False) == {}
+    with path.open("a") as f:
+        f.write(json.dumps(_record("seen", 7, 0.5, 0.4)) + "\n" + '{"split": "seen", "se')  # torn last line
+    done = open_records(path, settings, resume=True, overwrite=False)
+    assert list(done) == [("seen", 7)] and len(path.read_text().splitlines()) == 2
+    with pytest.raises(ValueError, match="pass --resume"):
+        open_records(path, settings, resume=False, overwrite=False)
+    with pytest.raises(ValueError, match=r"differing: \['weights'\]"):
+        open_records(path, {**settings, "weights": "other"}, resume=True, overwrite=False)
+    with path.open("a") as f:
+        f.write("not json\n" + json.dumps(_record("seen", 8, 0.5, 0.4)) + "\n")
+    with pytest.raises(ValueError, match="line 3 is not valid JSON"):
+        open_records(path, settings, resume=True, overwrite=False)
+    assert open_records(path, settings, resume=False, overwrite=True) == {}
+    with pytest.raises(SystemExit):
+        main(["--out", str(tmp_path), "--detectors", "antipodal"])
+    assert "pass --resume, --overwrite or another --out" in capsys.readouterr().err
+
+
+def test_benchmark_summary_gives_intervals_and_paired_differences():
+    from experiments.benchmark_detection import summarize_records
+
+    records = [_record("ycb", 1, 0.50, 0.30), _record("ycb", 2, 0.40, 0.30), _record("ycb", 3, 0.60, 0.40),
+               {"split": "ycb", "seed": 4, "error": "scene: broken mesh"}]
+    rows, paired = summarize_records(records, ["FlexLoG-heatmap", "antipodal"], ["ycb"])
+    heat = rows[0]
+    assert heat["scenes"] == 3 and heat["AP"] == pytest.approx(50.0) and heat["AP0.4"] == pytest.approx(25.0)
+    assert heat["AP_ci95"] == pytest.approx(1.96 * 10.0 / np.sqrt(3))
+    assert heat["errors"] == ["seed 4: scene: broken mesh"] and heat["TOAP"] is None
+    assert paired[0]["difference"] == pytest.approx(50 / 3) and paired[0]["scenes"] == 3
+    assert paired[0]["ci95"] == pytest.approx(1.96 * np.std([20, 10, 20], ddof=1) / np.sqrt(3))
