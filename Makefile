@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 OUT ?= runs/demo
 export DRAKE_ALLOW_NETWORK ?= meshcat
 
-DATA ?= data/seen600
+DATA ?= data/corpus600
 TRAIN_OUT ?= runs/train
 WORKERS ?= 2
 
@@ -42,29 +42,39 @@ station-demo: setup
 test: setup
 	$(PY) -m pytest -q -ra
 
-# Regenerates the shipped weights from the repository alone (the measured steps add up to about 2 h on 2 cores:
-# data 20 min, LoG 86 min, heatmap network 6 min; every step resumes when rerun).
+# Regenerates the shipped weights from the repository alone (docs/training.md has the measured time; every step
+# resumes when rerun).
 weights: setup
-	$(PY) -m flexlog.data --out $(DATA) --scenes 600 --shard_size 10 --workers $(WORKERS)
+	$(PY) -m flexlog.data --out $(DATA) --config_file flexlog/weights/data.yaml --workers $(WORKERS)
 	$(PY) -m flexlog.train --data $(DATA) --out $(TRAIN_OUT) --config_file flexlog/weights/train.yaml
 	cp $(TRAIN_OUT)/log.pt $(TRAIN_OUT)/heatmap.pt flexlog/weights/
 
-# The model ablation (docs/benchmarks.md, "Model ablation"): four LoG encoders trained alike on a 200-scene set
-# (2 epochs each), then scored with the shipped heatmap network on held-out scenes; about an hour on 2 cores, and
-# every step resumes.
-ABL_DATA ?= data/seen200
+# The model ablation and AP against corpus size (docs/benchmarks.md, "Model ablation"): four LoG encoders trained
+# alike on the first 200 scenes of the shipped weights' data, and the default encoder on 200 scenes drawn from
+# smaller nested subsets of the corpus (2 epochs each), all scored in one benchmark run with the shipped heatmap
+# network; every step resumes.
+ABL_DATA ?= data/corpus200
 ABL_OUT ?= runs/abl
+ABL_SIZES ?= 50 200
 ABL_MODEL_default := {}
 ABL_MODEL_pointnet := {encoder: pointnet}
 ABL_MODEL_wider := {width: 64}
 ABL_MODEL_deeper := {blocks: 2}
+ABL_TRAIN := --config_file flexlog/weights/train.yaml --what log \
+  --config_text "{log: {epochs: 2, shift_epochs: 1, anchor_sigma_deg: 0
 ablation: setup
-	$(PY) -m flexlog.data --out $(ABL_DATA) --scenes 200 --shard_size 10 --workers $(WORKERS)
+	$(PY) -m flexlog.data --out $(ABL_DATA) --config_file flexlog/weights/data.yaml --scenes 200 --workers $(WORKERS)
+	$(foreach n,$(ABL_SIZES),$(PY) -m flexlog.data --out $(ABL_DATA)_shapes$(n) --config_file flexlog/weights/data.yaml \
+	  --scenes 200 --config_text "{corpus_shapes: $(n)}" --workers $(WORKERS) &&) true
 	$(foreach m,default pointnet wider deeper,$(PY) -m flexlog.train --data $(ABL_DATA) --out $(ABL_OUT)/$(m) \
-	  --config_file flexlog/weights/train.yaml --what log \
-	  --config_text "{log: {epochs: 2, shift_epochs: 1, anchor_sigma_deg: 0, model: $(ABL_MODEL_$(m))}}" &&) true
-	$(PY) -m experiments.benchmark_detection --out $(ABL_OUT)/report --scenes 20 --detectors \
-	  --ablation $(foreach m,default pointnet wider deeper,$(m)=$(ABL_OUT)/$(m)/log.pt)
+	  $(ABL_TRAIN), model: $(ABL_MODEL_$(m))}}" &&) true
+	$(foreach n,$(ABL_SIZES),$(PY) -m flexlog.train --data $(ABL_DATA)_shapes$(n) --out $(ABL_OUT)/shapes$(n) \
+	  $(ABL_TRAIN)}}" &&) true
+	$(PY) -m experiments.benchmark_detection --out $(ABL_OUT)/report --scenes 20 --detectors antipodal --resume \
+	  --ablation $(foreach m,default pointnet wider deeper,$(m)=$(ABL_OUT)/$(m)/log.pt) \
+	  $(foreach n,$(ABL_SIZES),shapes$(n)=$(ABL_OUT)/shapes$(n)/log.pt)
+	$(PY) -m experiments.corpus_size --report $(ABL_OUT)/report/report.json --out $(ABL_OUT)/report/ap_vs_corpus_size.png \
+	  $(foreach n,$(ABL_SIZES),shapes$(n)=$(n)) default=all
 
 lint: setup
 	$(VENV)/bin/ruff check .
