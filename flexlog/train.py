@@ -1,6 +1,7 @@
 """Training of FlexLoG's two networks from `python -m flexlog.data` output: ``python -m flexlog.train``.
 
     python -m flexlog.train --data DATA --out RUN [--config_file F] [--config_text YAML] [--what both|log|heatmap]
+        [--device cpu|cuda]
 
 - The Local Grasp model (LoG) learns from the regions, the heatmap guidance network from the per-view heatmap
   samples of the same shards (flexlog.data.generate's docstring lists the arrays).
@@ -16,6 +17,8 @@
   continues where it stopped. The finished networks are ``<out>/log.pt`` and ``<out>/heatmap.pt`` (FlexLoG
   checkpoints carrying the config, anchors, data description and history in `extra`), the loss curves
   ``<out>/loss_log.png`` and ``<out>/loss_heatmap.png``, the per-epoch numbers ``<out>/history_<net>.json``.
+- `--device cuda` trains on a GPU through the same code: batches are assembled on the CPU and moved, the
+  checkpoints hold CPU tensors. A GPU is never required.
 """
 
 import argparse
@@ -318,6 +321,43 @@ def _load_state(path: Path) -> dict | None:
                          "over") from e
 
 
+def resolve_device(name: str) -> torch.device:
+    """The torch device to train on: 'cpu', or 'cuda' / 'cuda:N' when this torch build sees that GPU."""
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError) as e:
+        raise ValueError(f"device must be 'cpu', 'cuda' or 'cuda:N', got {name!r}") from e
+    _check(device.type in ("cpu", "cuda"), f"device must be 'cpu', 'cuda' or 'cuda:N', got {name!r}")
+    if device.type == "cuda":
+        _check(torch.cuda.is_available(), f"device {name!r}: this torch build ({torch.__version__}) sees no CUDA GPU; "
+               "train with --device cpu")
+        _check((device.index or 0) < torch.cuda.device_count(),
+               f"device {name!r}: only {torch.cuda.device_count()} CUDA device(s)")
+    return device
+
+
+def _to(batch, device: torch.device):
+    """A tensor, or a named tuple of tensors, on `device` (a no-op on the CPU)."""
+    if device.type == "cpu":
+        return batch
+    if isinstance(batch, torch.Tensor):
+        return batch.to(device, non_blocking=True)
+    return type(batch)(*[_to(t, device) if isinstance(t, torch.Tensor) else t for t in batch])
+
+
+def _rng_state(device: torch.device) -> dict:
+    state = {"torch_rng": torch.get_rng_state()}
+    if device.type == "cuda":
+        state["cuda_rng"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def _set_rng_state(state: dict, device: torch.device) -> None:
+    torch.set_rng_state(state["torch_rng"])
+    if device.type == "cuda" and "cuda_rng" in state:
+        torch.cuda.set_rng_state(state["cuda_rng"], device)
+
+
 def _prepare_out(out: Path, config: TrainConfig) -> None:
     out.mkdir(parents=True, exist_ok=True)
     text = yaml_dump_typed(config)
@@ -367,16 +407,19 @@ def plot_history(history: list[dict], path: Path, title: str) -> None:
 
 @torch.no_grad()
 def evaluate_log(model: LocalGraspModel, data: TrainingData, idx: np.ndarray, loss_fn: LoGLoss,
-                 batch_size: int = 256, sigma_deg: float = 0.0) -> dict:
+                 batch_size: int = 256, sigma_deg: float = 0.0, device: torch.device | None = None) -> dict:
     """Validation numbers: mean loss terms (teacher forced), theta-bin accuracy, and for labelled regions the mean
     soft label of the top-scored anchor (1 = the model's best anchor is on a ground-truth grasp)."""
+    device = device or torch.device("cpu")
     model.eval()
     sums: dict[str, float] = {}
     n_batches, correct, labelled, top_soft = 0, 0, 0, 0.0
     for start in range(0, len(idx), batch_size):
-        points, targets, _ = data.region_batch(idx[start:start + batch_size], model.anchors_gamma,
-                                               model.anchors_beta, sigma_deg=sigma_deg)
-        output = model(points, targets.theta_bin)
+        points, targets, _ = data.region_batch(idx[start:start + batch_size], model.anchors_gamma.cpu(),
+                                               model.anchors_beta.cpu(), sigma_deg=sigma_deg)
+        points, targets = _to(points, device), _to(targets, device)
+        with torch.no_grad():
+            output = model(points, targets.theta_bin)
         _, parts = loss_fn(output, targets)
         for k, v in parts.items():
             sums[k] = sums.get(k, 0.0) + v
@@ -391,7 +434,8 @@ def evaluate_log(model: LocalGraspModel, data: TrainingData, idx: np.ndarray, lo
             "theta_accuracy": correct / max(1, labelled), "top_anchor_soft": top_soft / max(1, labelled)}
 
 
-def train_log(config: TrainConfig, data: TrainingData, out: Path, show_progress: bool = True) -> Path:
+def train_log(config: TrainConfig, data: TrainingData, out: Path, show_progress: bool = True,
+              device: torch.device | None = None) -> Path:
     """Trains (or resumes) the LoG; returns the path of the finished ``log.pt``."""
     from tqdm import tqdm
 
@@ -412,6 +456,8 @@ def train_log(config: TrainConfig, data: TrainingData, out: Path, show_progress:
                f"log.model {model.config}")
         model.load_state_dict(start.state_dict())  # weights and anchors
         init_record = init_provenance(cfg.init, start_extra)
+    device = device or torch.device("cpu")
+    model.to(device)
     optimiser = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     shifter = AnchorShifter(model, update_every=cfg.shift_update_every, active_epochs=cfg.shift_epochs)
     loss_fn = LoGLoss(cfg.loss)
@@ -426,14 +472,13 @@ def train_log(config: TrainConfig, data: TrainingData, out: Path, show_progress:
         optimiser.load_state_dict(state["optimiser"])
         epoch, step_in_epoch, step, history = state["epoch"], state["step_in_epoch"], state["step"], state["history"]
         shifter.load_state(state["shifter"])
-        torch.set_rng_state(state["torch_rng"])
+        _set_rng_state(state, device)
         print(f"resuming LoG training at epoch {epoch}, step {step_in_epoch}/{steps_per_epoch}")
 
     def snapshot():
         atomic_torch_save(state_path, {"model": model.state_dict(), "optimiser": optimiser.state_dict(), "epoch": epoch,
                                  "step_in_epoch": step_in_epoch, "step": step, "history": history,
-                                 "shifter": shifter.state(),
-                                 "torch_rng": torch.get_rng_state()})
+                                 "shifter": shifter.state(), **_rng_state(device)})
 
     model.train()
     bar = tqdm(total=total, initial=step, unit="step", disable=not show_progress, desc="LoG")
@@ -449,8 +494,9 @@ def train_log(config: TrainConfig, data: TrainingData, out: Path, show_progress:
             n = len(batches[b])
             mirror = aug.random(n) < 0.5 if cfg.mirror else None
             turns = aug.integers(-cfg.rotate_steps, cfg.rotate_steps + 1, n) if cfg.rotate_steps else None
-            points, targets, shift = data.region_batch(batches[b], model.anchors_gamma, model.anchors_beta,
-                                                       mirror, turns, cfg.anchor_sigma_deg)
+            points, targets, shift = data.region_batch(batches[b], model.anchors_gamma.cpu(),
+                                                       model.anchors_beta.cpu(), mirror, turns, cfg.anchor_sigma_deg)
+            points, targets = _to(points, device), _to(targets, device)
             output = model(points, targets.theta_bin)
             loss, parts = loss_fn(output, targets)
             if not torch.isfinite(loss):
@@ -463,8 +509,8 @@ def train_log(config: TrainConfig, data: TrainingData, out: Path, show_progress:
             if shifter.active(epoch) and len(shift):
                 if shifter.add(shift[:, 0], shift[:, 1], epoch):
                     bar.write(f"anchors moved (update {shifter.updates}): gamma "
-                              f"{np.degrees(model.anchors_gamma.numpy()).round(1).tolist()} beta "
-                              f"{np.degrees(model.anchors_beta.numpy()).round(1).tolist()}")
+                              f"{np.degrees(model.anchors_gamma.cpu().numpy()).round(1).tolist()} beta "
+                              f"{np.degrees(model.anchors_beta.cpu().numpy()).round(1).tolist()}")
             for k, v in parts.items():
                 running[k] = running.get(k, 0.0) + v
             count += 1
@@ -480,7 +526,8 @@ def train_log(config: TrainConfig, data: TrainingData, out: Path, show_progress:
                 snapshot()
         if shifter.active(epoch) and epoch + 1 == cfg.shift_epochs:
             shifter.step()  # the last partial accumulation still counts
-        metrics = (evaluate_log(model, data, val_idx, loss_fn, sigma_deg=cfg.anchor_sigma_deg) if len(val_idx)
+        metrics = (evaluate_log(model, data, val_idx, loss_fn, sigma_deg=cfg.anchor_sigma_deg, device=device)
+                   if len(val_idx)
                    else {"loss": {}})
         history.append({"split": "val", "epoch_float": epoch + 1.0, **metrics,
                         "seconds": round(time.perf_counter() - start, 1)})
@@ -492,6 +539,7 @@ def train_log(config: TrainConfig, data: TrainingData, out: Path, show_progress:
         plot_history([h for h in history if h["loss"]], out / "loss_log.png", "LoG loss")
         (out / "history_log.json").write_text(json.dumps(history, indent=1))
     bar.close()
+    model.cpu()  # checkpoints hold CPU tensors, whatever trained them
     extra = {"train_config": yaml_dump_typed(config), "data": data.describe(),
              "train_regions": int(len(train_idx)), "val_regions": int(len(val_idx)),
              "anchors_deg": {"gamma": np.degrees(model.anchors_gamma.numpy()).tolist(),
@@ -515,13 +563,16 @@ def init_provenance(path: str | os.PathLike, extra: dict) -> dict:
 
 
 @torch.no_grad()
-def evaluate_heatmap(model: HeatmapNet, data: TrainingData, idx: np.ndarray, gamma: float) -> dict:
+def evaluate_heatmap(model: HeatmapNet, data: TrainingData, idx: np.ndarray, gamma: float,
+                     device: torch.device | None = None) -> dict:
     """Validation loss and, per view, whether the arg-max of the prediction lies on the target (target > 0.5)."""
+    device = device or torch.device("cpu")
     model.eval()
     total, hits, n = 0.0, 0, 0
     for start in range(0, len(idx), 16):
-        x, y, v = data.view_batch(idx[start:start + 16])
-        logits = model(x)
+        x, y, v = (_to(t, device) for t in data.view_batch(idx[start:start + 16]))
+        with torch.no_grad():
+            logits = model(x)
         loss, _ = heatmap_loss(logits, y, v, gamma)
         total += float(loss) * len(x)
         flat = (torch.sigmoid(logits) * v).flatten(1)
@@ -533,7 +584,8 @@ def evaluate_heatmap(model: HeatmapNet, data: TrainingData, idx: np.ndarray, gam
     return {"loss": {"heatmap": total / max(1, len(idx))}, "peak_on_target": hits / max(1, n)}
 
 
-def train_heatmap(config: TrainConfig, data: TrainingData, out: Path, show_progress: bool = True) -> Path:
+def train_heatmap(config: TrainConfig, data: TrainingData, out: Path, show_progress: bool = True,
+                  device: torch.device | None = None) -> Path:
     """Trains (or resumes) the heatmap network; returns the path of the finished ``heatmap.pt``."""
     from tqdm import tqdm
 
@@ -547,6 +599,8 @@ def train_heatmap(config: TrainConfig, data: TrainingData, out: Path, show_progr
     m = 2**cfg.model.levels
     _check(expected[0] == cfg.model.input_channels and H % m == 0 and W % m == 0,
            f"heatmap data input {expected} does not fit heatmap.model {cfg.model}")
+    device = device or torch.device("cpu")
+    model.to(device)
     optimiser = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = math.ceil(len(train_idx) / cfg.batch_size)
     total = steps_per_epoch * cfg.epochs
@@ -558,7 +612,7 @@ def train_heatmap(config: TrainConfig, data: TrainingData, out: Path, show_progr
         model.load_state_dict(state["model"])
         optimiser.load_state_dict(state["optimiser"])
         epoch, step, history = state["epoch"], state["step"], state["history"]
-        torch.set_rng_state(state["torch_rng"])
+        _set_rng_state(state, device)
         print(f"resuming heatmap training at epoch {epoch}")
     model.train()
     bar = tqdm(total=total, initial=step, unit="step", disable=not show_progress, desc="heatmap")
@@ -569,7 +623,7 @@ def train_heatmap(config: TrainConfig, data: TrainingData, out: Path, show_progr
             for group in optimiser.param_groups:
                 group["lr"] = cfg.lr * _lr_factor(step, total, min(100, total // 10), 0.02)
             flip = rng.random(len(batch)) < 0.5 if cfg.flip else None
-            x, y, v = data.view_batch(batch, flip)
+            x, y, v = (_to(t, device) for t in data.view_batch(batch, flip))
             loss, _ = heatmap_loss(model(x), y, v, cfg.focal_gamma)
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"heatmap loss is {float(loss)} at epoch {epoch}")
@@ -582,24 +636,27 @@ def train_heatmap(config: TrainConfig, data: TrainingData, out: Path, show_progr
             bar.update(1)
         history.append({"split": "train", "epoch_float": epoch + 1.0, "loss": {"heatmap": running / max(1, count)}})
         if len(val_idx):
-            metrics = evaluate_heatmap(model, data, val_idx, cfg.focal_gamma)
+            metrics = evaluate_heatmap(model, data, val_idx, cfg.focal_gamma, device=device)
             history.append({"split": "val", "epoch_float": epoch + 1.0, **metrics})
             bar.set_postfix(val=f"{metrics['loss']['heatmap']:.3f}", peak=f"{metrics['peak_on_target']:.2f}")
         epoch += 1
         atomic_torch_save(state_path, {"model": model.state_dict(), "optimiser": optimiser.state_dict(), "epoch": epoch,
-                                 "step": step, "history": history, "torch_rng": torch.get_rng_state()})
+                                 "step": step, "history": history, **_rng_state(device)})
         plot_history(history, out / "loss_heatmap.png", "heatmap loss")
         (out / "history_heatmap.json").write_text(json.dumps(history, indent=1))
     bar.close()
+    model.cpu()
     extra = {"train_config": yaml_dump_typed(config), "data": data.describe(), "train_views": int(len(train_idx)),
              "val_views": int(len(val_idx)), "final_val": history[-1] if history else {}}
     return save_heatmap(out / "heatmap.pt", model.eval(), extra)
 
 
 def run(config: TrainConfig, data_folder: str | os.PathLike, out: str | os.PathLike, what: str = "both",
-        show_progress: bool = True) -> dict[str, Path]:
-    """Trains the networks named by `what` ('both', 'log', 'heatmap'); returns their checkpoint paths."""
+        show_progress: bool = True, device: str = "cpu") -> dict[str, Path]:
+    """Trains the networks named by `what` ('both', 'log', 'heatmap') on `device` ('cpu', or 'cuda' when a GPU is
+    there: the same code path); returns their checkpoint paths."""
     _check(what in ("both", "log", "heatmap"), f"what must be 'both', 'log' or 'heatmap', got {what!r}")
+    torch_device = resolve_device(device)
     out = Path(out)
     _prepare_out(out, config)
     if config.threads:
@@ -608,9 +665,9 @@ def run(config: TrainConfig, data_folder: str | os.PathLike, out: str | os.PathL
     print(f"{data.folder}: {len(data)} regions in {len(data.shards)} shards")
     paths = {}
     if what in ("both", "log"):
-        paths["log"] = train_log(config, data, out, show_progress)
+        paths["log"] = train_log(config, data, out, show_progress, torch_device)
     if what in ("both", "heatmap"):
-        paths["heatmap"] = train_heatmap(config, data, out, show_progress)
+        paths["heatmap"] = train_heatmap(config, data, out, show_progress, torch_device)
     return paths
 
 
@@ -622,10 +679,11 @@ def main(argv=None) -> None:
     parser.add_argument("--config_file", help="YAML file of a TrainConfig")
     parser.add_argument("--config_text", help="YAML overrides on top, e.g. '{log: {epochs: 2}}'")
     parser.add_argument("--what", default="both", choices=("both", "log", "heatmap"))
+    parser.add_argument("--device", default="cpu", help="cpu (default), or cuda / cuda:N to train on a GPU")
     parser.add_argument("--no_progress", action="store_true")
     args = parser.parse_args(argv)
     paths = run(load_config(args.config_file, args.config_text), args.data, args.out, args.what,
-                show_progress=not args.no_progress)
+                show_progress=not args.no_progress, device=args.device)
     for name, path in paths.items():
         print(f"{name}: {path}")
 

@@ -257,3 +257,21 @@ def test_the_model_learns_the_label_depth_and_decodes_at_it(data, tmp_path):
     assert grasp_depth(dataclasses.replace(model.config, grasp_depth=0.0), DecodeConfig()) == 0.01
     with pytest.raises(ValueError, match="depth must be in"):
         DecodeConfig(depth=-0.01)
+
+
+def test_a_device_torch_cannot_use_is_refused_by_name():
+    assert train.resolve_device("cpu").type == "cpu"
+    for name, message in (("tpu", "must be 'cpu', 'cuda'"), ("banana", "must be 'cpu', 'cuda'")):
+        with pytest.raises(ValueError, match=message):
+            train.resolve_device(name)
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="sees no CUDA GPU"):
+            train.resolve_device("cuda")
+
+
+def test_training_on_an_explicit_device_matches_the_default(data, tmp_path):
+    config = train.load_config(text=TINY)
+    default = train.run(config, data, tmp_path / "a", what="log", show_progress=False)["log"]
+    explicit = train.run(config, data, tmp_path / "b", what="log", show_progress=False, device="cpu")["log"]
+    a, b = _state(default)[0], _state(explicit)[0]
+    assert all(torch.equal(a[k], b[k]) for k in a)
