@@ -1,12 +1,13 @@
 # The training config of the shipped weights (flexlog/weights/log.pt and heatmap.pt): TrainConfig's defaults,
-# written out, with Gaussian soft anchor labels (sigma 12 deg; the default 0 is the spec's cos(angle / 2)).
+# written out, with Gaussian soft anchor labels (sigma 12 deg; the default 0 is the spec's cos(angle / 2)), and
+# 5 LoG epochs, which keep data and training of the 600 corpus scenes (about 300 k regions) within 2.5 h on 2 cores.
 # python -m flexlog.train --data DATA --out RUN --config_file flexlog/weights/train.yaml
 seed: 0
 val_every: 10
 threads: 2
 checkpoint_every: 500
 log:
-  epochs: 7
+  epochs: 5
   batch_size: 64
   lr: 0.001
   final_lr_ratio: 0.02
