@@ -22,6 +22,7 @@ FlexLoG-heatmap minus the baseline scene by scene) to `--out`.
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import time
 import traceback
@@ -59,6 +60,12 @@ class DetectorEntry:
 DETECTORS = ("uniform", "heatmap", "antipodal")
 
 
+def file_digest(path: Path) -> str:
+    """The first 12 hex digits of the file's SHA-256: the records name the weights by content, so a run resumes
+    only with the weights it began with, wherever they lie."""
+    return "sha256:" + hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
+
+
 def make_detectors(log_checkpoint: Path | None, heatmap_checkpoint: Path | None, k_regions: int,
                    workspace: list[float] | None = None, detectors: tuple[str, ...] = DETECTORS,
                    variants: list[tuple[str, Path]] | None = None,
@@ -69,7 +76,7 @@ def make_detectors(log_checkpoint: Path | None, heatmap_checkpoint: Path | None,
     log = log_checkpoint if log_checkpoint is not None else SHIPPED_LOG
     heatmap = heatmap_checkpoint if heatmap_checkpoint is not None else SHIPPED_HEATMAP
     flexlog = FlexLoG.from_checkpoint(log, heatmap)
-    weights = f"LoG weights {log}, heatmap weights {heatmap}"
+    weights = f"LoG weights {log} ({file_digest(log)}), heatmap weights {heatmap} ({file_digest(heatmap)})"
     flexlog.config.max_regions = k_regions
     flexlog.config.workspace = list(workspace or [])
     entries = []
@@ -86,7 +93,7 @@ def make_detectors(log_checkpoint: Path | None, heatmap_checkpoint: Path | None,
         entries.append(DetectorEntry(f"FlexLoG-heatmap [{label}]", variant.detect,
                                      lambda v=variant: v.last.timings, Heatmap(k=k_regions), toap=False,
                                      torch_threads=few, config=variant.config))
-        weights += f"; [{label}] LoG weights {path}"
+        weights += f"; [{label}] LoG weights {path} ({file_digest(path)})"
     for depth in decode_depths or []:
         config = dataclasses.replace(flexlog.config, decode=dataclasses.replace(flexlog.config.decode, depth=depth))
         variant = FlexLoG.from_checkpoint(log, heatmap, config)
@@ -283,7 +290,10 @@ def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: in
                  for path in [log_checkpoint or SHIPPED_LOG] + [p for _, p in variants or []]]
     held_out = "; ".join(dict.fromkeys(sentences))  # each distinct sentence once
     names = [d.name for d in detectors]
-    settings = {"weights": weights, "detectors": names, "objects": objects, "k_regions": k_regions}
+    checkpoints = [log_checkpoint or SHIPPED_LOG, heatmap_checkpoint or SHIPPED_HEATMAP]
+    checkpoints += [p for _, p in variants or []]
+    settings = {"weights": [file_digest(p) for p in checkpoints], "detectors": names, "objects": objects,
+                "k_regions": k_regions}
     path = out / RECORDS
     done = open_records(path, settings, resume, overwrite)
     if done:

@@ -1,6 +1,7 @@
 """The shipped FlexLoG weights (flexlog/weights): they load, describe how they were made, and detect real grasps."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -120,3 +121,16 @@ def test_benchmark_summary_gives_intervals_and_paired_differences():
     assert heat["errors"] == ["seed 4: scene: broken mesh"] and heat["TOAP"] is None
     assert paired[0]["difference"] == pytest.approx(50 / 3) and paired[0]["scenes"] == 3
     assert paired[0]["ci95"] == pytest.approx(1.96 * np.std([20, 10, 20], ddof=1) / np.sqrt(3))
+
+
+def test_benchmark_names_weights_by_content(tmp_path):
+    from experiments.benchmark_detection import file_digest
+    from flexlog.detector import SHIPPED_LOG
+
+    copy = tmp_path / "elsewhere.pt"
+    copy.write_bytes(SHIPPED_LOG.read_bytes())
+    assert file_digest(copy) == file_digest(SHIPPED_LOG)
+    assert re.fullmatch(r"sha256:[0-9a-f]{12}", file_digest(copy))
+    data = SHIPPED_LOG.read_bytes()
+    copy.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))
+    assert file_digest(copy) != file_digest(SHIPPED_LOG)
