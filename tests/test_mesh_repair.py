@@ -189,6 +189,23 @@ def test_a_ycb_object_weighs_its_published_mass(tmp_path):
     assert o.params["density"] == pytest.approx(0.097 / o.volume)
 
 
+def test_the_ycb_split_ships_its_decompositions(tmp_path):
+    """One shipped decomposition per scan of the split, keyed by content, none stale; with an empty cache a scan
+    loads from them without running CoACD (nothing is written to the cache)."""
+
+    def key(ycb_id):
+        data = ycb.mesh_file(ycb_id).read_bytes()
+        return f"{user_mesh._cache_key(data, 1.0, user_mesh.DecompositionParams())}.npz"
+
+    shipped = {p.name for p in user_mesh.SHIPPED_CONVEX.glob("*.npz")}
+    assert shipped == {key(n.split("/")[1]) for n in ycb.list_ycb()} and len(shipped) == 69
+    cache = tmp_path / "cache"
+    o = ycb.make_ycb_object("ycb/003_cracker_box", cache_dir=cache)
+    assert not cache.exists()
+    pieces, _ = user_mesh._read_cache(user_mesh.SHIPPED_CONVEX / key("003_cracker_box"))
+    assert o.num_pieces == len(pieces) == 4
+
+
 def test_the_ycb_split_lists_the_graspable_scans_and_names_the_rest():
     excluded = ycb.excluded_objects()
     names = ycb.list_ycb()

@@ -16,7 +16,9 @@ Collision geometry is a CoACD convex decomposition (each hull thinned to at most
 is its own hull) of the mesh simplified within 0.5 % of its size. It is cached on disk, with the stable resting
 poses and the repairs, as a small .npz keyed by the SHA-256 of the file's bytes, the scale, the repair version and
 the decomposition parameters, in ``cache_dir``, else ``$STATION_CACHE_DIR/convex``, else
-``~/.cache/flexlog-station/convex``; a second load of the same file does not run CoACD.
+``~/.cache/flexlog-station/convex``; a second load of the same file does not run CoACD. The decompositions of
+the ``ycb`` split's scans ship with the package (`SHIPPED_CONVEX`, read when the cache lacks an entry), so a fresh
+install does not spend the half hour CoACD takes on them.
 """
 
 import dataclasses
@@ -79,6 +81,10 @@ class DecompositionParams:
             raise ValueError(f"DecompositionParams.max_convex_hull must be >= 1 (or -1), got {self.max_convex_hull}")
         if self.max_vertices < 4:
             raise ValueError(f"DecompositionParams.max_vertices must be >= 4, got {self.max_vertices}")
+
+
+# Read-only decompositions shipped with the package (the ycb split's), found by the same content key as the cache.
+SHIPPED_CONVEX = Path(__file__).resolve().parent / "ycb_convex"
 
 
 def default_cache_dir() -> Path:
@@ -180,7 +186,7 @@ def _load_cached(
     data = path.read_bytes()
     key = _cache_key(data, scale, decomposition)
     file = Path(cache_dir) / f"{key}.npz"
-    cached = _read_cache(file)
+    cached = _read_cache(file) or _read_cache(SHIPPED_CONVEX / file.name)
     mesh, repairs = read_solid(path, scale, data=data)
     com = np.asarray(mesh.center_mass, dtype=float)
     mesh.apply_translation(-com)
@@ -236,7 +242,8 @@ def check_mesh_file(path: str | os.PathLike, scale: float = 1.0,
         raise MeshLoadError(f"{path}: mesh file not found" if not path.exists() else f"{path}: not a file")
     data = path.read_bytes()
     cache = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
-    record = _read_record(cache / f"{_cache_key(data, scale, DecompositionParams())}.npz")
+    name = f"{_cache_key(data, scale, DecompositionParams())}.npz"
+    record = _read_record(cache / name) or _read_record(SHIPPED_CONVEX / name)
     if record is not None:
         return MeshCheck(path, *record)
     mesh, repairs = read_solid(path, scale, data=data)

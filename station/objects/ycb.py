@@ -13,8 +13,8 @@ its files are found through the import system's spec of the package.
 
 Masses are the published ones (see `YCB_MASSES`); objects whose mass was not published (parts of sets) get
 density x volume with the density stated in `UNPUBLISHED_DENSITY`. Friction and collision geometry are those of any
-user mesh (`load_mesh_object`, CoACD pieces cached on disk); the first load of each object on a machine runs CoACD
-(`python -m station.objects ycb` builds them all ahead).
+user mesh (`load_mesh_object`, CoACD pieces); the split's decompositions ship with the package
+(`station.objects.user_mesh.SHIPPED_CONVEX`), so no scan of it is decomposed on a fresh install.
 """
 
 import functools
