@@ -24,13 +24,25 @@ def test_shipped_files_are_small_and_describe_their_training():
         assert path.is_file() and path.stat().st_size < 8e6, path
     extra = load_checkpoint(SHIPPED_LOG, "log").extra
     data = extra["data"]
-    assert "split: seen" in data["datagen_config"] and data["regions"] > 100_000
+    assert "split: corpus" in data["datagen_config"] and data["regions"] > 300_000
     assert extra["train_regions"] + extra["val_regions"] == data["regions"]
-    assert "epochs: 7" in extra["train_config"]
+    assert "epochs: 5" in extra["train_config"]
+    # Labelled at one finger depth, which the model records and decodes at.
+    assert load_checkpoint(SHIPPED_LOG, "log").config["grasp_depth"] == pytest.approx(0.015)
     # One stage from scratch: Gaussian soft anchor labels, anchors shifted during the first epochs.
     assert "anchor_sigma_deg: 12" in extra["train_config"] and extra["anchor_updates"] >= 1
     assert not extra.get("init")
     assert check_held_out(SHIPPED_LOG, range(1_000_000, 1_000_030)).startswith("none")
+
+
+def test_the_weights_readme_names_every_corpus_source_and_its_licence():
+    from station.objects import corpus
+
+    text = (SHIPPED_LOG.parent / "README.md").read_text()
+    for source in corpus.SOURCES:
+        name = {"urdf": "random_urdfs", "superquadric": "superquadrics", "revolved": "revolved"}.get(source, source)
+        assert name in text, source
+    assert corpus.PYBULLET in text and "zlib" in text and "BSD-3-Clause" in text
 
 
 def test_pretrained_detector_finds_good_grasps_on_a_rendered_scene():
