@@ -66,6 +66,17 @@ def file_digest(path: Path) -> str:
     return "sha256:" + hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
 
 
+def detector_configs(detectors: list[DetectorEntry]) -> dict[str, dict]:
+    """Each detector's config as plain JSON (the workspace, which follows each scene, left out): the records hold
+    it, so a run resumes only with the settings it began with."""
+    out = {}
+    for d in detectors:
+        config = dataclasses.asdict(d.config) if dataclasses.is_dataclass(d.config) else {}
+        config.pop("workspace", None)
+        out[d.name] = json.loads(json.dumps(config, default=str))
+    return out
+
+
 def make_detectors(log_checkpoint: Path | None, heatmap_checkpoint: Path | None, k_regions: int,
                    workspace: list[float] | None = None, detectors: tuple[str, ...] = DETECTORS,
                    variants: list[tuple[str, Path]] | None = None,
@@ -293,7 +304,7 @@ def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: in
     checkpoints = [log_checkpoint or SHIPPED_LOG, heatmap_checkpoint or SHIPPED_HEATMAP]
     checkpoints += [p for _, p in variants or []]
     settings = {"weights": [file_digest(p) for p in checkpoints], "detectors": names, "objects": objects,
-                "k_regions": k_regions}
+                "k_regions": k_regions, "configs": detector_configs(detectors)}
     path = out / RECORDS
     done = open_records(path, settings, resume, overwrite)
     if done:

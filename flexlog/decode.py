@@ -22,10 +22,12 @@ class DecodeConfig:
     top_anchors: int = 20
     max_gamma: float = np.pi / 3
     min_score: float = 0.0
-    # Decoded grasps get the finger depth the model learned (`LoGConfig.grasp_depth`); `depth` > 0 overrides it,
-    # and `fallback_depth` serves a model trained on labels of several depths. 2 cm more width than predicted,
-    # from the 20 best anchors of each region: tuned on held-out tuning scenes (docs/decisions.md).
+    # Decoded grasps close `beyond_learned` deeper than the finger depth the model learned (`LoGConfig.grasp_depth`):
+    # the pads then cover more of the faces the labels found; `depth` > 0 overrides both, and `fallback_depth`
+    # serves a model trained on labels of several depths. 2 cm more width than predicted, from the 20 best anchors
+    # of each region. All tuned on held-out tuning scenes (docs/decisions.md).
     depth: float = 0.0
+    beyond_learned: float = 0.005
     fallback_depth: float = 0.01
     max_width: float = 0.085  # the 2F-85's stroke
     min_width: float = 0.005
@@ -35,11 +37,18 @@ class DecodeConfig:
         if not (0 <= self.depth <= 0.05 and 0 < self.fallback_depth <= 0.05):
             raise ValueError(f"DecodeConfig: depth must be in [0, 0.05] m (0 = the model's) and fallback_depth in "
                              f"(0, 0.05] m, got {self.depth} and {self.fallback_depth}")
+        if not 0 <= self.beyond_learned <= 0.02:
+            raise ValueError(f"DecodeConfig: beyond_learned must be in [0, 0.02] m, got {self.beyond_learned}")
 
 
 def grasp_depth(model_config: LoGConfig, config: DecodeConfig) -> float:
-    """The finger depth decoded grasps get (m): the override, else the model's learned depth, else the fallback."""
-    return float(config.depth or model_config.grasp_depth or config.fallback_depth)
+    """The finger depth decoded grasps get (m): the override, else the model's learned depth plus
+    `beyond_learned`, else the fallback."""
+    if config.depth:
+        return float(config.depth)
+    if model_config.grasp_depth:
+        return float(model_config.grasp_depth + config.beyond_learned)
+    return float(config.fallback_depth)
 
 
 def decode(output: LoGOutput, centres_C: np.ndarray, R_CL: np.ndarray, region_ids: np.ndarray,

@@ -252,8 +252,11 @@ def test_the_model_learns_the_label_depth_and_decodes_at_it(data, tmp_path):
     path = train.run(train.load_config(text=TINY), one_depth, tmp_path / "run", what="log", show_progress=False)["log"]
     model, _ = load_log(path)
     assert model.config.grasp_depth == 0.015
-    assert grasp_depth(model.config, DecodeConfig()) == 0.015
-    assert grasp_depth(model.config, DecodeConfig(depth=0.02)) == 0.02
+    assert grasp_depth(model.config, DecodeConfig()) == pytest.approx(0.02)  # 5 mm beyond the labels' depth
+    assert grasp_depth(model.config, DecodeConfig(beyond_learned=0.0)) == 0.015
+    assert grasp_depth(model.config, DecodeConfig(depth=0.025)) == 0.025
+    with pytest.raises(ValueError, match="beyond_learned"):
+        DecodeConfig(beyond_learned=-0.001)
     assert grasp_depth(dataclasses.replace(model.config, grasp_depth=0.0), DecodeConfig()) == 0.01
     with pytest.raises(ValueError, match="depth must be in"):
         DecodeConfig(depth=-0.01)

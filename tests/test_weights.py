@@ -89,6 +89,12 @@ def test_decode_depth_variants_differ_only_in_their_depth():
     assert [e.name for e in entries] == ["FlexLoG-heatmap [depth 1 cm]", "FlexLoG-heatmap [depth 2.5 cm]"]
     assert [e.config.decode.depth for e in entries] == [0.01, 0.025]
     assert entries[0].config.decode.width_margin == entries[1].config.decode.width_margin
+    # The records' settings hold each detector's config, so a resumed run cannot mix decode settings.
+    from experiments.benchmark_detection import detector_configs
+
+    configs = detector_configs(entries)
+    assert [c["decode"]["depth"] for c in configs.values()] == [0.01, 0.025] and "workspace" not in configs[
+        entries[0].name]
 
 
 def _record(split, seed, heatmap_ap, baseline_ap):
