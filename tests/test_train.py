@@ -238,7 +238,7 @@ def test_fine_tuning_starts_from_the_checkpoint(data, tmp_path):
         train.run(train.load_config(text=other), data, tmp_path / "other", what="log", show_progress=False)
 
 
-def test_the_model_learns_the_label_depth_and_decodes_at_it(data, tmp_path):
+def test_the_model_learns_the_label_depth_and_decodes_beyond_it(data, tmp_path):
     from flexlog.decode import DecodeConfig, grasp_depth
 
     d = train.TrainingData(data)

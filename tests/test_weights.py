@@ -27,7 +27,7 @@ def test_shipped_files_are_small_and_describe_their_training():
     assert "split: corpus" in data["datagen_config"] and data["regions"] > 300_000
     assert extra["train_regions"] + extra["val_regions"] == data["regions"]
     assert "epochs: 5" in extra["train_config"]
-    # Labelled at one finger depth, which the model records and decodes at.
+    # Labelled at one finger depth, which the model records (the decoder closes 5 mm beyond it).
     assert load_checkpoint(SHIPPED_LOG, "log").config["grasp_depth"] == pytest.approx(0.015)
     # One stage from scratch: Gaussian soft anchor labels, anchors shifted during the first epochs.
     assert "anchor_sigma_deg: 12" in extra["train_config"] and extra["anchor_updates"] >= 1
