@@ -49,8 +49,7 @@ SPLITS = ("seen", "similar", "novel", "ycb")
 @dataclass
 class DetectorEntry:
     name: str
-    run: object  # callable(depth, intrinsics, guidance, X_WC, seed) -> GraspSet
-    timings: object  # callable() -> dict of the last call's stage times
+    run: object  # callable(depth, intrinsics, guidance, X_WC, seed) -> Detection (a GraspDetector's detect)
     guidance: object  # default guidance for AP (None for target-only)
     toap: bool = True  # also run mask guidance for TOAP (off for a second guidance of the same detector)
     torch_threads: int = 2  # torch's intra-op threads while this detector runs (experiments.pipeline.torch_threads)
@@ -92,29 +91,25 @@ def make_detectors(log_checkpoint: Path | None, heatmap_checkpoint: Path | None,
     flexlog.config.workspace = list(workspace or [])
     entries = []
     if "uniform" in detectors:
-        entries.append(DetectorEntry("FlexLoG-uniform", flexlog.detect, lambda: flexlog.last.timings, Uniform(),
+        entries.append(DetectorEntry("FlexLoG-uniform", flexlog.detect, Uniform(),
                                      torch_threads=torch_threads("uniform"), config=flexlog.config))
     few = torch_threads("heatmap")  # K regions (and the TOAP mask's): the compiled kernels take the cores
     if "heatmap" in detectors and flexlog.heatmap_model is not None:
-        entries.append(DetectorEntry("FlexLoG-heatmap", flexlog.detect, lambda: flexlog.last.timings,
-                                     Heatmap(k=k_regions), toap="uniform" not in detectors, torch_threads=few,
-                                     config=flexlog.config))
+        entries.append(DetectorEntry("FlexLoG-heatmap", flexlog.detect, Heatmap(k=k_regions),
+                                     toap="uniform" not in detectors, torch_threads=few, config=flexlog.config))
     for label, path in variants or []:
         variant = FlexLoG.from_checkpoint(path, heatmap, dataclasses.replace(flexlog.config))
-        entries.append(DetectorEntry(f"FlexLoG-heatmap [{label}]", variant.detect,
-                                     lambda v=variant: v.last.timings, Heatmap(k=k_regions), toap=False,
-                                     torch_threads=few, config=variant.config))
+        entries.append(DetectorEntry(f"FlexLoG-heatmap [{label}]", variant.detect, Heatmap(k=k_regions),
+                                     toap=False, torch_threads=few, config=variant.config))
         weights += f"; [{label}] LoG weights {path} ({file_digest(path)})"
     for depth in decode_depths or []:
         config = dataclasses.replace(flexlog.config, decode=dataclasses.replace(flexlog.config.decode, depth=depth))
         variant = FlexLoG.from_checkpoint(log, heatmap, config)
         entries.append(DetectorEntry(f"FlexLoG-heatmap [depth {100 * depth:g} cm]", variant.detect,
-                                     lambda v=variant: v.last.timings, Heatmap(k=k_regions), toap=False,
-                                     torch_threads=few, config=variant.config))
+                                     Heatmap(k=k_regions), toap=False, torch_threads=few, config=variant.config))
     if "antipodal" in detectors:
         baseline = AntipodalDetector(AntipodalConfig(workspace=list(workspace or [])))
-        entries.append(DetectorEntry("antipodal", baseline.detect, lambda: baseline.last_timings, Uniform(),
-                                     config=baseline.config))
+        entries.append(DetectorEntry("antipodal", baseline.detect, Uniform(), config=baseline.config))
     return entries, weights
 
 
@@ -212,10 +207,10 @@ def score_scene(detectors: list[DetectorEntry], split: str, seed: int, objects: 
         try:
             torch.set_num_threads(d.torch_threads)
             start = time.perf_counter()
-            grasps = d.run(view.depth, intrinsics, d.guidance, view.X_WC, seed)
+            detection = d.run(view.depth, intrinsics, d.guidance, view.X_WC, seed)
             seconds = time.perf_counter() - start
-            stages = {k: float(v) for k, v in d.timings().items()}
-            grasps = grasps.transformed(X_CW, "C")
+            stages = {k: float(v) for k, v in detection.timings.items()}
+            grasps = detection.grasps.transformed(X_CW, "C")
             result = evaluate_scene(grasps, truth)
             entry = {"ap": float(result.ap), "ap_mu": {f"{m:g}": float(v) for m, v in result.ap_mu.items()},
                      "physical": float(evaluate_physical(grasps, truth, cloud=cloud).ap), "toap": None,
@@ -223,7 +218,7 @@ def score_scene(detectors: list[DetectorEntry], split: str, seed: int, objects: 
             if target is not None and d.toap:
                 torch.set_num_threads(torch_threads("mask"))
                 mask = Mask(view.label == target.label)
-                target_grasps = d.run(view.depth, intrinsics, mask, view.X_WC, seed).transformed(X_CW, "C")
+                target_grasps = d.run(view.depth, intrinsics, mask, view.X_WC, seed).grasps.transformed(X_CW, "C")
                 entry["toap"] = float(toap(target_grasps, truth, target.label, cloud=cloud))
         except Exception as e:
             entry = {"error": f"{e!r}\n{traceback.format_exc(limit=3)}"}

@@ -40,7 +40,7 @@ def pick_problems(seed: int, objects: int, grasps_per_scene: int, collision: Col
     view = render_scene(scenario, scene_for(scenario))[0]
     intrinsics = Intrinsics.from_matrix(view.K, view.depth.shape[1], view.depth.shape[0])
     baseline = AntipodalDetector(AntipodalConfig(workspace=station_workspace(scenario)))
-    grasps = baseline.detect(view.depth, intrinsics, None, X_WC=view.X_WC, seed=seed)
+    grasps = baseline.detect(view.depth, intrinsics, None, X_WC=view.X_WC, seed=seed).grasps
     points = points_from_depth(view.depth, intrinsics, view.X_WC)
     scene = PlanningScene.build(scenario, obstacle_boxes(points, collision), collision.voxel, config=collision)
     q_home = np.asarray(scenario.robot.q0)

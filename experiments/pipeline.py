@@ -1,8 +1,9 @@
 """One function that builds the whole system into one Drake diagram: station + grasp detector block + pick-and-place
 controller. It is also the documented example of composing the blocks in your own diagram:
 
-    station  camera0.depth_image, camera0.X_WC, camera0.rgb_image --> detector (FlexLoGSystem) --> grasps_W
-    grasps_W, camera0.depth_image, camera0.X_WC, ur5e.state_estimated, gripper.state_measured --> controller
+    guidance source (a constant request, or a scripted user) guidance --> detector, controller
+    station  camera0.depth_image, camera0.X_WC, camera0.rgb_image --> detector (GraspDetectorSystem) --> detection
+    detection, camera0.depth_image, camera0.X_WC, ur5e.state_estimated, gripper.state_measured --> controller
     controller ur5e.position, gripper.position, gripper.force_limit --> station
 """
 
@@ -21,7 +22,7 @@ from flexlog.baselines.antipodal import AntipodalConfig, AntipodalDetector
 from flexlog.detector import SHIPPED_HEATMAP, SHIPPED_LOG, FlexLoG
 from flexlog.geometry import Intrinsics
 from flexlog.guidance import GuidanceRequest, Heatmap, Uniform
-from flexlog.system import FlexLoGSystem
+from flexlog.system import GraspDetectorSystem
 from planning.pick import PickAndPlaceController, PickConfig
 from station.clutter import resolve_clutter
 from station.scenario import Scenario
@@ -54,7 +55,7 @@ class PipelineConfig:
 class PipelineParts:
     station: Diagram
     station_parts: StationParts
-    detector: FlexLoGSystem
+    detector: GraspDetectorSystem
     controller: PickAndPlaceController
 
 
@@ -141,7 +142,7 @@ def build_pipeline(config: PipelineConfig, meshcat: Meshcat | None = None, scene
     builder.AddNamedSystem("station", station)
     intrinsics = Intrinsics.from_matrix(scenario.camera.intrinsics(), scenario.camera.width, scenario.camera.height)
     detector = make_detector(config)
-    flexlog = builder.AddNamedSystem("grasp_detector", FlexLoGSystem(detector, intrinsics, seed=config.seed))
+    flexlog = builder.AddNamedSystem("grasp_detector", GraspDetectorSystem(detector, intrinsics, seed=config.seed))
     cam = scenario.camera.name
     builder.Connect(station.GetOutputPort(f"{cam}.depth_image"), flexlog.GetInputPort("depth_image"))
     builder.Connect(station.GetOutputPort(f"{cam}.X_WC"), flexlog.GetInputPort("X_WC"))
@@ -158,13 +159,14 @@ def build_pipeline(config: PipelineConfig, meshcat: Meshcat | None = None, scene
             if port.get_name() not in sources:
                 raise ValueError(f"guidance_system input port {port.get_name()!r} is not one of {list(sources)}")
             builder.Connect(sources[port.get_name()], port)
-        builder.Connect(source.GetOutputPort("guidance"), flexlog.GetInputPort("guidance"))
+        guidance_port = source.GetOutputPort("guidance")
     else:
         request = guidance if guidance is not None else default_guidance(config, detector)
         source = builder.AddNamedSystem("guidance", ConstantValueSource(AbstractValue.Make(request)))
-        builder.Connect(source.get_output_port(), flexlog.GetInputPort("guidance"))
-    builder.Connect(flexlog.GetOutputPort("grasps_W"), controller.GetInputPort("grasps_W"))
-    builder.Connect(flexlog.GetOutputPort("detection_reason"), controller.GetInputPort("detection_reason"))
+        guidance_port = source.get_output_port()
+    builder.Connect(guidance_port, flexlog.GetInputPort("guidance"))
+    builder.Connect(guidance_port, controller.GetInputPort("guidance"))
+    builder.Connect(flexlog.GetOutputPort("detection"), controller.GetInputPort("detection"))
     builder.Connect(station.GetOutputPort(f"{cam}.depth_image"), controller.GetInputPort("depth_image"))
     builder.Connect(station.GetOutputPort(f"{cam}.X_WC"), controller.GetInputPort("X_WC"))
     builder.Connect(station.GetOutputPort("ur5e.state_estimated"), controller.GetInputPort("ur5e.state"))

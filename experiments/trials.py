@@ -361,8 +361,8 @@ def judge(report, before: dict, after: dict, positions: dict, target: str | None
     """(outcome 'success' / 'failure', reason, the object the grasp was on) of one controller report.
     before / after: object name -> 'bin' / 'table' / 'off'; positions: name -> position before the attempt."""
     grasped = None
-    if report.grasp and positions:
-        centre = np.asarray(report.grasp[13:16])
+    if report.grasp is not None and positions:
+        centre = report.grasp.centre
         grasped = min(positions, key=lambda n: float(np.linalg.norm(positions[n] - centre)))
     if report.outcome != "released":
         return "failure", report.reason or "failed", grasped
@@ -495,7 +495,8 @@ def _simulate(config, job, scene_dir: Path, base: dict, records: list, emit, use
             outcome, reason, grasped = judge(report, before, after, positions, target)
             knocked = sorted(n for n in after if after[n] == "off" and before.get(n) != "off")
             record = {"type": "attempt", **base, "attempt": report.attempt, "target": target,
-                      "grasped_object": grasped, "grasp": [round(float(x), 6) for x in report.grasp],
+                      "grasped_object": grasped,
+                      "grasp": [round(float(x), 6) for x in report.grasp.to_row()] if report.grasp else [],
                       "detection_s": round(report.detection_time, 4), "planning_s": round(report.planning_time, 4),
                       "execution_s": round(report.end_time - report.start_time, 3),
                       "candidates_tried": report.candidates_tried, "contact": report.contact,
@@ -507,8 +508,8 @@ def _simulate(config, job, scene_dir: Path, base: dict, records: list, emit, use
                 record["click"] = [int(u), int(v)]
             emit(record)
             records.append(record)
-            if report.grasp:
-                chosen.append((report.grasp, outcome == "success"))
+            if report.grasp is not None:
+                chosen.append((report.grasp.to_row(), outcome == "success"))
             failures_in_a_row = 0 if outcome == "success" else failures_in_a_row + 1
             before, positions = after, new_positions
             collisions = set()

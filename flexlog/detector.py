@@ -2,7 +2,8 @@
 
     detector = FlexLoG.pretrained()  # the weights shipped in flexlog/weights (see its README.md)
     detector = FlexLoG.from_checkpoint("log.pt", heatmap_path="heatmap.pt")  # or your own
-    grasps_W = detector.detect(depth, intrinsics, Heatmap(), X_WC=X_WC)
+    detection = detector.detect(depth, intrinsics, Heatmap(), X_WC=X_WC)  # flexlog.detection.Detection
+    detection.grasps, detection.reason, detection.timings
 
 Stages: point cloud -> guidance picks region centres -> regions (ball query + FPS, local frames) -> Local Grasp
 model -> decode -> restriction to the target (box / mask / click guidance) -> collision filter against the
@@ -21,6 +22,7 @@ import torch
 from flexlog import compiled
 from flexlog.checkpoint import load_log
 from flexlog.decode import DecodeConfig, decode
+from flexlog.detection import Detection
 from flexlog.geometry import Intrinsics, check_depth, depth_to_points, project, valid_depth_mask
 from flexlog.grasp import GraspSet, nms, nms_checked
 from flexlog.gripper import GripperModel, PointChecker, collides_with_plane
@@ -83,20 +85,6 @@ class FlexLoGConfig:
                 raise ValueError(f"FlexLoGConfig.{name} must be >= 1, got {getattr(self, name)}")
 
 
-@dataclass
-class Detection:
-    """What one call of `FlexLoG.detect` produced besides the grasps."""
-
-    reason: str = ""
-    heatmap: np.ndarray | None = None  # (H, W) float32: best local score per region spliced into the image
-    guidance_heatmap: np.ndarray | None = None  # (H, W) float32 of the heatmap guidance network
-    n_regions: int = 0
-    timings: dict[str, float] = field(default_factory=dict)
-    # Set when the uniform fallback ran: why the heatmap pass found no grasp ("" otherwise). reason, heatmap,
-    # n_regions and timings are then the fallback's; timings["heatmap_pass"] is the first pass's total.
-    fallback_from: str = ""
-
-
 class FlexLoG:
     """The grasp detector object (plain Python; see `FlexLoGSystem` for the Drake block)."""
 
@@ -107,7 +95,6 @@ class FlexLoG:
         self.heatmap_model = heatmap_model.eval() if isinstance(heatmap_model, torch.nn.Module) else heatmap_model
         self.config = config or FlexLoGConfig()
         self.gripper = gripper or GripperModel()
-        self.last = Detection()
 
     @staticmethod
     def pretrained(config: FlexLoGConfig | None = None, heatmap: bool = True) -> "FlexLoG":
@@ -123,27 +110,28 @@ class FlexLoG:
         return FlexLoG(model, heatmap_model, config)
 
     def detect(self, depth: np.ndarray, intrinsics: Intrinsics, guidance: GuidanceRequest | None = None,
-               X_WC: np.ndarray | None = None, seed: int = 0, rgb: np.ndarray | None = None) -> GraspSet:
-        """Ranked grasps (camera frame, or world frame when `X_WC` (4x4) is given); details in `self.last`.
+               X_WC: np.ndarray | None = None, seed: int = 0, rgb: np.ndarray | None = None) -> Detection:
+        """Ranked grasps (camera frame, or world frame when `X_WC` (4x4) is given) with the reason when there is
+        none, per-stage timings and the heatmaps (`flexlog.detection.Detection`).
 
         depth: (H, W) float32 metres; rgb: optional (H, W, 3) uint8 for an RGB-D heatmap network. Heatmap guidance
         that finds no grasp falls back to the uniform grid (`FlexLoGConfig.fallback_uniform`)."""
         guidance = guidance if guidance is not None else Uniform()
-        grasps = self._detect(depth, intrinsics, guidance, X_WC, seed, rgb)
-        if len(grasps) == 0 and isinstance(guidance, Heatmap) and self.config.fallback_uniform:
-            first = self.last
-            grasps = self._detect(depth, intrinsics, Uniform(), X_WC, seed, rgb)
-            self.last.fallback_from = first.reason or "no grasp"
-            self.last.guidance_heatmap = first.guidance_heatmap
-            self.last.timings["heatmap_pass"] = first.timings.get("total", 0.0)
-            self.last.timings["total"] += self.last.timings["heatmap_pass"]
-            if len(grasps) == 0:
-                self.last.reason = f"{self.last.reason} (also on the uniform grid after heatmap guidance: " \
-                                   f"{self.last.fallback_from})"
-        return grasps
+        detection = self._detect(depth, intrinsics, guidance, X_WC, seed, rgb)
+        if len(detection.grasps) == 0 and isinstance(guidance, Heatmap) and self.config.fallback_uniform:
+            first = detection
+            detection = self._detect(depth, intrinsics, Uniform(), X_WC, seed, rgb)
+            detection.fallback_from = first.reason or "no grasp"
+            detection.guidance_heatmap = first.guidance_heatmap
+            detection.timings["heatmap_pass"] = first.timings.get("total", 0.0)
+            detection.timings["total"] += detection.timings["heatmap_pass"]
+            if len(detection.grasps) == 0:
+                detection.reason = f"{detection.reason} (also on the uniform grid after heatmap guidance: " \
+                                   f"{detection.fallback_from})"
+        return detection
 
     def _detect(self, depth: np.ndarray, intrinsics: Intrinsics, guidance: GuidanceRequest,
-                X_WC: np.ndarray | None, seed: int, rgb: np.ndarray | None) -> GraspSet:
+                X_WC: np.ndarray | None, seed: int, rgb: np.ndarray | None) -> Detection:
         cfg = self.config
         timings: dict[str, float] = {}
         clock = time.perf_counter()
@@ -182,19 +170,19 @@ class FlexLoG:
                 centres = dataclasses.replace(centres, reason="no region centre inside the workspace")
         lap("guidance")
         frame = "W" if X_WC is not None else "C"
-        self.last = Detection(reason=centres.reason, guidance_heatmap=getattr(centres, "heatmap", None),
-                              timings=timings)
+        result = Detection(GraspSet.empty(frame), reason=centres.reason,
+                           guidance_heatmap=getattr(centres, "heatmap", None), timings=timings)
         if len(centres.points_C) == 0:
             timings["total"] = time.perf_counter() - start
-            return GraspSet.empty(frame)
+            return result
         regions = make_regions(points_C, centres, cfg.region)
         kept = np.nonzero(regions.keep)[0]
-        self.last.n_regions = len(kept)
+        result.n_regions = len(kept)
         lap("regions")
         if len(kept) == 0:
-            self.last.reason = "no region has enough points"
+            result.reason = "no region has enough points"
             timings["total"] = time.perf_counter() - start
-            return GraspSet.empty(frame)
+            return result
         outputs = []
         with torch.inference_mode():
             points_L = torch.from_numpy(np.ascontiguousarray(regions.points_L[kept], dtype=np.float32))
@@ -213,7 +201,7 @@ class FlexLoG:
             on_target[inside] = centres.target_mask[uv[inside, 1], uv[inside, 0]]
             grasps = grasps.take(np.nonzero(on_target)[0])
             if len(grasps) == 0:
-                self.last.reason = "no grasp on the target"
+                result.reason = "no grasp on the target"
         if cfg.workspace and X_WC is not None and len(grasps):
             grasps = grasps.take(np.flatnonzero(_in_workspace(grasps.t, X_WC, cfg.workspace)))
         if cfg.max_approach_deg < 180.0 and len(grasps):
@@ -224,8 +212,8 @@ class FlexLoG:
             grasps = grasps.take(np.argsort(-grasps.score, kind="stable")[:cfg.max_candidates])
         if cfg.collision_filter and len(grasps):
             grasps, check_seconds = self._collision_free_nms(grasps, sparse, plane)
-            if len(grasps) == 0 and not self.last.reason:
-                self.last.reason = "every predicted grasp collides with the observed points or holds nothing"
+            if len(grasps) == 0 and not result.reason:
+                result.reason = "every predicted grasp collides with the observed points or holds nothing"
             lap("nms")
             timings["collision"], timings["nms"] = check_seconds, timings["nms"] - check_seconds
         else:
@@ -236,11 +224,12 @@ class FlexLoG:
             lap("nms")
         if isinstance(guidance, (Uniform, Heatmap)):
             cell = guidance.grid_px if isinstance(guidance, Uniform) else guidance.cell_px
-            self.last.heatmap = _splice_heatmap(output, centres.pixels[regions.index[kept]], intrinsics, cell)
+            result.heatmap = _splice_heatmap(output, centres.pixels[regions.index[kept]], intrinsics, cell)
         timings["total"] = time.perf_counter() - start
         if X_WC is not None:
             grasps = grasps.transformed(np.asarray(X_WC, dtype=np.float64), "W")
-        return grasps
+        result.grasps = grasps
+        return result
 
     def _collision_free_nms(self, grasps: GraspSet, sparse: np.ndarray, plane) -> tuple[GraspSet, float]:
         """NMS over the grasps that clear the support plane (`plane`, (normal, point) or None) and the observed

@@ -172,6 +172,11 @@ class Mask:
         mask.flags.writeable = False
         object.__setattr__(self, "mask", mask)
 
+    def __repr__(self) -> str:  # the pixel count and bounding box, not the image
+        v, u = np.nonzero(self.mask)
+        box = f", box=({u.min()}, {v.min()}, {u.max() + 1}, {v.max() + 1})" if len(u) else ""
+        return f"Mask({len(u)} px of {self.mask.shape[1]}x{self.mask.shape[0]}{box})"
+
 
 GuidanceRequest = Uniform | Heatmap | Click | Box | Mask
 
@@ -201,6 +206,8 @@ HeatmapModel = Callable[..., np.ndarray]  # (depth, intrinsics[, rgb=...]) -> (H
 
 # The requests that choose their centres among `select_centres`' allowed pixels (Uniform and Click ignore them).
 MASKABLE = (Heatmap, Box, Mask)
+# The target-oriented requests: they name one object, and grasps are kept on it only.
+TARGETED = (Click, Box, Mask)
 
 
 def select_centres(request: GuidanceRequest, depth: np.ndarray, intrinsics: Intrinsics, heatmap_model=None,

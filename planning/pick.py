@@ -21,9 +21,11 @@ from pydrake.systems.sensors import ImageDepth32F
 from pydrake.trajectories import PiecewisePolynomial
 from scipy.spatial import cKDTree
 
+from flexlog.detection import Detection
 from flexlog.geometry import Intrinsics
 from flexlog.grasp import GraspSet
 from flexlog.gripper import PointChecker, collides_with_plane
+from flexlog.guidance import TARGETED, GuidanceRequest, Uniform
 from planning.collision import CollisionConfig, PlanningScene, obstacle_boxes, points_from_depth
 from planning.contact import ContactConfig, ContactVerdict, check_contacts, surface_points
 from planning.ik import X_G_FLIP, solve_grasp, solve_tool_pose
@@ -397,16 +399,42 @@ def held_object_points(points_W: np.ndarray, X_WG: np.ndarray, width: float, dep
 
 
 @dataclass
+class ExecutedGrasp:
+    """The grasp an attempt executed, in the world frame: its pose X_WG (4 x 4, `flexlog.grasp` convention),
+    width, height, the depth executed (`PickConfig.extra_depth`) and the depth the detector gave, and its score."""
+
+    X_WG: np.ndarray
+    width: float
+    height: float
+    depth: float
+    detected_depth: float
+    score: float
+
+    @property
+    def centre(self) -> np.ndarray:
+        return np.asarray(self.X_WG)[:3, 3]
+
+    def to_row(self) -> list[float]:
+        """The 17-float GraspNet row (score, width, height, depth, R, t, object id -1), at the executed depth."""
+        X = np.asarray(self.X_WG, dtype=float)
+        return [self.score, self.width, self.height, self.depth, *X[:3, :3].ravel(), *X[:3, 3], -1.0]
+
+
+@dataclass
 class AttemptReport:
-    """One pick attempt as the controller saw it."""
+    """One pick attempt as the controller saw it: the grasp executed (None when none was chosen), the guidance
+    target it answered ("" for scene-level guidance), the detection's reason and per-stage timings."""
 
     attempt: int
     outcome: str  # "released" (the object was carried to the bin and dropped) or "failed"
     reason: str = ""
-    grasp: list[float] = field(default_factory=list)  # the 17-float GraspNet row of the chosen grasp (world)
+    grasp: ExecutedGrasp | None = None
+    target: str = ""  # the target-oriented guidance request (a click, box or mask), as text
     grasp_width_measured: float = float("nan")
     planning_time: float = 0.0
-    detection_time: float = 0.0
+    detection_time: float = 0.0  # the detection's own "total"
+    detection_reason: str = ""
+    detection_timings: dict[str, float] = field(default_factory=dict)
     start_time: float = 0.0
     end_time: float = 0.0
     candidates_tried: int = 0
@@ -440,11 +468,12 @@ class PickAndPlaceController(LeafSystem):
     @system{PickAndPlaceController,
       @input_port{ur5e.state} (12: measured q, v),
       @input_port{gripper.state} (2: measured opening and its rate),
-      @input_port{grasps_W} (abstract GraspSet, world frame, ranked),
+      @input_port{detection} (abstract flexlog.detection.Detection: ranked world-frame grasps, the reason when
+        there is none, timings; `GraspDetectorSystem`'s output),
       @input_port{depth_image} (ImageDepth32F, for obstacles from the observed cloud),
       @input_port{X_WC} (abstract RigidTransform),
-      @input_port{detection_reason} (optional abstract str: the detector's reason when it found no grasp; it
-        completes the attempt's "no grasp found"),
+      @input_port{guidance} (optional abstract guidance request the detection answered: a target-oriented one is
+        recorded as the attempt's target),
       @output_port{ur5e.position} (6), @output_port{gripper.position} (1), @output_port{gripper.force_limit} (1),
       @output_port{attempts} (abstract list[AttemptReport]), @output_port{done} (1: 1 when finished)}
     """
@@ -458,11 +487,11 @@ class PickAndPlaceController(LeafSystem):
         self._q_home = np.asarray(scenario.robot.q0, dtype=float)
         self._arm_state = self.DeclareVectorInputPort("ur5e.state", 12)
         self._gripper_state = self.DeclareVectorInputPort("gripper.state", 2)
-        self._grasps = self.DeclareAbstractInputPort("grasps_W", AbstractValue.Make(GraspSet.empty("W")))
+        self._detection = self.DeclareAbstractInputPort("detection", AbstractValue.Make(Detection(GraspSet.empty("W"))))
         self._depth = self.DeclareAbstractInputPort(
             "depth_image", Value(ImageDepth32F(intrinsics.width, intrinsics.height)))
         self._X_WC = self.DeclareAbstractInputPort("X_WC", Value(RigidTransform()))
-        self._detection_reason = self.DeclareAbstractInputPort("detection_reason", AbstractValue.Make(""))
+        self._guidance = self.DeclareAbstractInputPort("guidance", AbstractValue.Make(Uniform()))
         self._mode = self.DeclareAbstractState(AbstractValue.Make(_Mode(q_hold=self._q_home.copy())))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._Update)
         self.DeclareVectorOutputPort("ur5e.position", 6, self._CalcArm, prerequisites_of_calc={
@@ -604,9 +633,12 @@ class PickAndPlaceController(LeafSystem):
     # ---- helpers -------------------------------------------------------------------------------------------
     def _perceive_and_plan(self, context, mode: _Mode, q_now: np.ndarray, t: float) -> None:
         cfg = self._config
-        t0 = time.perf_counter()
-        grasps: GraspSet = self._grasps.Eval(context)  # evaluating runs the detector (cached per input)
-        detection_time = time.perf_counter() - t0
+        detection: Detection = self._detection.Eval(context)  # evaluating runs the detector (cached per input)
+        grasps = detection.grasps
+        if grasps.frame != "W":
+            raise ValueError(f"the controller's detection input must hold world-frame grasps, got frame "
+                             f"{grasps.frame!r}")
+        guidance: GuidanceRequest | None = self._guidance.Eval(context) if self._guidance.HasValue(context) else None
         depth = np.array(self._depth.Eval(context).data, copy=False)[:, :, 0]
         X_WC = self._X_WC.Eval(context).GetAsMatrix4()
         points_W = points_from_depth(depth, self._intrinsics, X_WC)
@@ -618,17 +650,20 @@ class PickAndPlaceController(LeafSystem):
         selection = select_and_plan(grasps, q_now, scene, points_W, cfg, avoid=mode.failed_grasps,
                                     surface_W=surface)
         reason = selection.reason
-        if len(grasps) == 0 and self._detection_reason.HasValue(context):
-            why = self._detection_reason.Eval(context)
-            reason = f"{reason}: {why}" if why else reason
-        mode.current = AttemptReport(attempt=mode.attempt, outcome="", reason=reason,
-                                     planning_time=selection.planning_time, detection_time=detection_time,
-                                     start_time=t, candidates_tried=selection.tried)
+        if len(grasps) == 0 and detection.reason:
+            reason = f"{reason}: {detection.reason}"
+        mode.current = AttemptReport(
+            attempt=mode.attempt, outcome="", reason=reason,
+            target=repr(guidance) if isinstance(guidance, TARGETED) else "",
+            planning_time=selection.planning_time, detection_time=float(detection.timings.get("total", 0.0)),
+            detection_reason=detection.reason, detection_timings=dict(detection.timings), start_time=t,
+            candidates_tried=selection.tried)
         mode.plan = selection.plan
         if selection.plan is not None:
-            row = grasps.take([selection.plan.grasp_index]).to_rows()[0]
-            row[3] = selection.plan.depth  # the depth executed (see PickConfig.extra_depth)
-            mode.current.grasp = [float(v) for v in row]
+            i = selection.plan.grasp_index
+            mode.current.grasp = ExecutedGrasp(
+                np.array(grasps.X[i]), float(grasps.width[i]), float(grasps.height[i]), float(selection.plan.depth),
+                float(grasps.depth[i]), float(grasps.score[i]))
             if selection.plan.contact is not None:
                 mode.current.contact = selection.plan.contact.summary()
 

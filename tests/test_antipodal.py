@@ -67,7 +67,7 @@ def detector() -> AntipodalDetector:
 @pytest.fixture(scope="module")
 def cube_scene(detector):
     depth = render([CUBE])
-    return depth, detector.detect(depth, K, seed=0)
+    return depth, detector.detect(depth, K, seed=0).grasps
 
 
 def assert_grasps_equal(a: GraspSet, b: GraspSet):
@@ -109,7 +109,7 @@ def test_no_grasp_collides_with_the_observed_points(cube_scene):
 
 def test_cubes_close_together_give_collision_free_grasps(detector):
     depth = render([((0.0, 0.0), 0.0), ((0.055, 0.0), 0.0), ((0.0, 0.058), 0.0)])  # gaps of 1.5 and 1.8 cm
-    grasps = detector.detect(depth, K, seed=0)
+    grasps = detector.detect(depth, K, seed=0).grasps
     assert len(grasps) >= 3
     points, _ = depth_to_points(depth, K)
     check = check_grasps(points, grasps, GripperModel(), min_between=1)
@@ -157,10 +157,10 @@ def test_approach_comes_from_the_camera_side(cube_scene):
 
 def test_same_seed_same_grasps(detector, cube_scene):
     depth, grasps = cube_scene
-    again = AntipodalDetector().detect(depth.copy(), K, seed=0)
+    again = AntipodalDetector().detect(depth.copy(), K, seed=0).grasps
     assert_grasps_equal(grasps, again)
     np.testing.assert_array_equal(grasps.region_id, again.region_id)
-    other_seed = detector.detect(depth, K, seed=7)
+    other_seed = detector.detect(depth, K, seed=7).grasps
     assert_best_grasp_on_cube(other_seed)
 
 
@@ -169,7 +169,7 @@ def test_world_frame_is_the_camera_frame_transformed(detector, cube_scene):
     X_WC = np.eye(4)
     X_WC[:3, :3] = [[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]  # looking down at the world's -z
     X_WC[:3, 3] = [0.5, 0.1, 0.7]
-    grasps_W = detector.detect(depth, K, X_WC=X_WC, seed=0)
+    grasps_W = detector.detect(depth, K, X_WC=X_WC, seed=0).grasps
     assert grasps_W.frame == "W"
     assert_grasps_equal(grasps_W, grasps_C.transformed(X_WC, "W"))
     # The cube's top is 4 cm above the world table plane z = 0; grasps come from above.
@@ -178,18 +178,18 @@ def test_world_frame_is_the_camera_frame_transformed(detector, cube_scene):
 
 def test_heatmap_guidance_behaves_like_uniform(detector, cube_scene):
     depth, grasps = cube_scene
-    assert_grasps_equal(detector.detect(depth, K, Heatmap(), seed=0), grasps)
-    assert_grasps_equal(detector.detect(depth, K, Uniform(), seed=0), grasps)
+    assert_grasps_equal(detector.detect(depth, K, Heatmap(), seed=0).grasps, grasps)
+    assert_grasps_equal(detector.detect(depth, K, Uniform(), seed=0).grasps, grasps)
 
 
 def test_mask_guidance_keeps_only_grasps_on_the_target(detector):
     depth = render([CUBE, OTHER])
     mask = render([OTHER]) < TABLE - 1e-6  # the pixels of the other cube only
-    everything = detector.detect(depth, K, seed=0)
+    everything = detector.detect(depth, K, seed=0).grasps
     near_cube = np.hypot(everything.t[:, 0] - CUBE[0][0], everything.t[:, 1] - CUBE[0][1]) < 0.04
     assert near_cube.any() and (~near_cube).any(), "without a target both cubes get grasps"
 
-    grasps = detector.detect(depth, K, Mask(mask), seed=0)
+    grasps = detector.detect(depth, K, Mask(mask), seed=0).grasps
     assert len(grasps) > 0
     uv = pixels_of(grasps.t)
     assert np.all(mask[uv[:, 1], uv[:, 0]])
@@ -201,36 +201,36 @@ def test_box_and_click_guidance_target_one_cube(detector):
     (x, y), _ = OTHER
     u, v = pixels_of(np.array([[x, y, TABLE - SIZE]]))[0]
     for request in (Box((u - 25, v - 25, u + 25, v + 25)), Click([(u, v)])):
-        grasps = detector.detect(depth, K, request, seed=0)
+        grasps = detector.detect(depth, K, request, seed=0).grasps
         assert len(grasps) > 0, type(request).__name__
         assert np.all(np.hypot(grasps.t[:, 0] - x, grasps.t[:, 1] - y) < 0.03), type(request).__name__
 
 
 def test_noisy_depth_still_finds_the_cube(detector):
-    grasps = detector.detect(add_noise(render([CUBE]), seed=3), K, seed=0)
+    grasps = detector.detect(add_noise(render([CUBE]), seed=3), K, seed=0).grasps
     assert_best_grasp_on_cube(grasps)
 
 
 @pytest.mark.parametrize("noisy", [False, True])
 def test_bare_table_gives_no_good_grasp(detector, noisy):
     depth = render([])
-    grasps = detector.detect(add_noise(depth) if noisy else depth, K, seed=0)
+    detection = detector.detect(add_noise(depth) if noisy else depth, K, seed=0)
+    grasps = detection.grasps
     assert len(grasps) == 0 or grasps.score.max() < 0.3
     if len(grasps) == 0:
-        assert detector.last_reason
+        assert detection.reason
 
 
 def test_max_grasps_is_a_prefix_of_the_ranking(detector, cube_scene):
     depth, grasps = cube_scene
-    top = detector.detect(depth, K, seed=0, max_grasps=3)
+    top = detector.detect(depth, K, seed=0, max_grasps=3).grasps
     assert_grasps_equal(top, grasps.take(np.arange(min(3, len(grasps)))))
-    assert len(detector.detect(depth, K, seed=0, max_grasps=0)) == 0
+    assert len(detector.detect(depth, K, seed=0, max_grasps=0).grasps) == 0
 
 
 def test_timings_per_stage(detector, cube_scene):
     depth, _ = cube_scene
-    detector.detect(depth, K, seed=0)
-    t = detector.last_timings
+    t = detector.detect(depth, K, seed=0).timings
     assert {"cloud", "normals", "sampling", "collision", "nms", "total"} <= set(t)
     assert all(v >= 0 for v in t.values())
     assert t["total"] >= max(v for k, v in t.items() if k != "total")
@@ -255,9 +255,9 @@ def test_bad_requests_raise(detector, cube_scene):
 
 def test_empty_target_gives_no_grasp(detector, cube_scene):
     depth, _ = cube_scene
-    grasps = detector.detect(depth, K, Mask(np.zeros(K.shape, bool)), X_WC=np.eye(4))
-    assert len(grasps) == 0 and grasps.frame == "W"
-    assert "mask is empty" in detector.last_reason
+    detection = detector.detect(depth, K, Mask(np.zeros(K.shape, bool)), X_WC=np.eye(4))
+    assert len(detection.grasps) == 0 and detection.grasps.frame == "W"
+    assert "mask is empty" in detection.reason
 
 
 @pytest.mark.parametrize("field, value", [("n_samples", 0), ("voxel", 0.0), ("normal_radius", 0.0), ("depths", []),
@@ -275,10 +275,10 @@ def test_a_fixture_outside_the_workspace_gets_no_grasp_and_a_large_pile_still_co
     wall = ((-0.25, 0.05), 0.1)
     depth = np.minimum(render([CUBE]), render([wall], size=0.36))
     inside = AntipodalDetector(AntipodalConfig(workspace=[-0.05, 0.3, -0.3, 0.3, 0.0, TABLE + 0.01]))
-    grasps = inside.detect(depth, K, X_WC=np.eye(4), seed=0)
+    grasps = inside.detect(depth, K, X_WC=np.eye(4), seed=0).grasps
     assert_best_grasp_on_cube(grasps)
     assert np.all(np.hypot(grasps.t[:, 0] - CUBE[0][0], grasps.t[:, 1] - CUBE[0][1]) < 0.04)
-    anywhere = AntipodalDetector().detect(depth, K, X_WC=np.eye(4), seed=0)
+    anywhere = AntipodalDetector().detect(depth, K, X_WC=np.eye(4), seed=0).grasps
     assert np.any(anywhere.t[:, 0] < -0.05), "the block's edges are grasped too"
     with pytest.raises(ValueError, match="workspace"):
         AntipodalConfig(workspace=[0.0, 1.0, 0.0])
@@ -292,7 +292,7 @@ def test_grasps_on_a_rendered_station_scene_lie_on_the_objects():
 
     scenario, view, intrinsics = rendered_view()
     detector = AntipodalDetector(AntipodalConfig(workspace=station_workspace(scenario)))
-    grasps = detector.detect(view.depth, intrinsics, X_WC=view.X_WC, seed=0)
+    grasps = detector.detect(view.depth, intrinsics, X_WC=view.X_WC, seed=0).grasps
     assert len(grasps) >= 10 and grasps.frame == "W"
     assert np.all(grasps.approach[:, 2] < -0.4), "from above"
     np.testing.assert_allclose(grasps.R[:, 2, 1], 0.0, atol=0.05)  # closing axes parallel to the table (z = 0)
@@ -305,5 +305,5 @@ def test_grasps_on_a_rendered_station_scene_lie_on_the_objects():
     best = slice(0, 5)
     assert not result.empty[0] and np.count_nonzero(result.empty[best]) <= 1, "an object between the fingers"
     assert result.quality[0] > 0 and np.count_nonzero(result.quality[best] > 0) >= 3
-    again = detector.detect(view.depth, intrinsics, X_WC=view.X_WC, seed=0)
+    again = detector.detect(view.depth, intrinsics, X_WC=view.X_WC, seed=0).grasps
     assert_grasps_equal(grasps, again)

@@ -3,6 +3,7 @@ import pytest
 import torch
 from rendered import rendered_view
 
+from flexlog.detection import Detection, GraspDetector
 from flexlog.detector import FlexLoG, FlexLoGConfig
 from flexlog.geometry import DepthError, depth_to_points, project
 from flexlog.grasp import GraspSet
@@ -24,24 +25,26 @@ def detector():
 
 def test_uniform_detection_is_ranked_collision_free_and_deterministic(detector):
     _, view, intrinsics = rendered_view()
-    grasps = detector.detect(view.depth, intrinsics, COARSE)
+    detection = detector.detect(view.depth, intrinsics, COARSE)
+    grasps = detection.grasps
     assert 0 < len(grasps) <= detector.config.max_grasps and grasps.frame == "C"
     assert np.all(np.diff(grasps.score) <= 0)
     assert np.all((grasps.width > 0) & (grasps.width <= 0.085))
     points, _ = depth_to_points(view.depth, intrinsics)
     assert not check_grasps(points, grasps, detector.gripper, min_between=1).collides.any()
-    again = detector.detect(view.depth, intrinsics, COARSE)
+    again = detector.detect(view.depth, intrinsics, COARSE).grasps
     np.testing.assert_array_equal(again.to_rows(), grasps.to_rows())
-    assert set(detector.last.timings) >= {"cloud", "guidance", "regions", "network", "decode", "collision", "total"}
-    heat = detector.last.heatmap
+    assert set(detection.timings) >= {"cloud", "guidance", "regions", "network", "decode", "collision", "total"}
+    assert detection.reason == "" and detection.n_regions > 0
+    heat = detection.heatmap
     assert heat.shape == view.depth.shape and heat.dtype == np.float32
     assert 0 < heat.max() <= 1 and heat.min() >= 0
 
 
 def test_world_frame_output_is_the_camera_output_moved(detector):
     _, view, intrinsics = rendered_view()
-    camera = detector.detect(view.depth, intrinsics, COARSE)
-    world = detector.detect(view.depth, intrinsics, COARSE, X_WC=view.X_WC)
+    camera = detector.detect(view.depth, intrinsics, COARSE).grasps
+    world = detector.detect(view.depth, intrinsics, COARSE, X_WC=view.X_WC).grasps
     assert world.frame == "W"
     np.testing.assert_allclose(world.X, view.X_WC @ camera.X, atol=1e-9)
 
@@ -50,11 +53,12 @@ def test_mask_guidance_returns_only_grasps_on_the_target(detector):
     _, view, intrinsics = rendered_view()
     target = view.visible_objects()[0]
     mask = view.label == target.label
-    grasps = detector.detect(view.depth, intrinsics, Mask(mask))
+    detection = detector.detect(view.depth, intrinsics, Mask(mask))
+    grasps = detection.grasps
     assert len(grasps) > 0
     uv = np.round(project(grasps.t, intrinsics)).astype(int)
     assert mask[uv[:, 1], uv[:, 0]].all()
-    assert detector.last.n_regions <= detector.config.max_regions
+    assert detection.n_regions <= detector.config.max_regions
 
 
 def test_box_and_click_guidance(detector):
@@ -62,13 +66,13 @@ def test_box_and_click_guidance(detector):
     target = view.visible_objects()[0]
     v, u = np.nonzero(view.label == target.label)
     box = (int(u.min()), int(v.min()), int(u.max()) + 1, int(v.max()) + 1)
-    grasps = detector.detect(view.depth, intrinsics, Box(box))
+    grasps = detector.detect(view.depth, intrinsics, Box(box)).grasps
     uv = np.round(project(grasps.t, intrinsics)).astype(int)
     assert len(grasps) > 0
     assert np.all((uv[:, 0] >= box[0]) & (uv[:, 0] < box[2]) & (uv[:, 1] >= box[1]) & (uv[:, 1] < box[3]))
     i = len(u) // 2
     clicked = detector.detect(view.depth, intrinsics, Click(((int(u[i]), int(v[i])),)))
-    assert isinstance(clicked, GraspSet)
+    assert isinstance(clicked, Detection) and isinstance(clicked.grasps, GraspSet)
 
 
 def test_a_click_segment_uses_the_detectors_support_plane(detector, monkeypatch):
@@ -113,7 +117,7 @@ def test_bad_inputs_are_clear(detector):
     with pytest.raises(DepthError, match="intrinsics"):
         detector.detect(view.depth[:100], intrinsics, COARSE)
     empty = detector.detect(view.depth, intrinsics, Mask(np.zeros_like(view.depth, dtype=bool)))
-    assert len(empty) == 0 and "empty" in detector.last.reason
+    assert len(empty.grasps) == 0 and "empty" in empty.reason
 
 
 def test_heatmap_guidance_with_a_heatmap_network(detector):
@@ -124,10 +128,11 @@ def test_heatmap_guidance_with_a_heatmap_network(detector):
     torch.manual_seed(1)
     with_heatmap = FlexLoG(detector.model, HeatmapNet(HeatmapConfig()))
     with_heatmap.config.collision_filter = False  # an untrained model's grasps mostly hold nothing
-    grasps = with_heatmap.detect(view.depth, intrinsics, Heatmap(k=16))
-    assert 0 < with_heatmap.last.n_regions <= 16
+    detection = with_heatmap.detect(view.depth, intrinsics, Heatmap(k=16))
+    grasps = detection.grasps
+    assert 0 < detection.n_regions <= 16
     assert len(grasps) > 0 and np.all(np.diff(grasps.score) <= 0)
-    assert with_heatmap.last.guidance_heatmap.shape == view.depth.shape
+    assert detection.guidance_heatmap.shape == view.depth.shape
     with pytest.raises(ValueError, match="heatmap"):
         detector.detect(view.depth, intrinsics, Heatmap(k=16))  # no heatmap network loaded
 
@@ -145,8 +150,9 @@ def test_workspace_keeps_the_heatmap_budget_inside_it(detector):
     side[pixels[:, 1], pixels[:, 0]] = np.where(p_W[:, 0] < x_cut, 1.0, 0.5) * (p_W[:, 2] > 0.01)
     det = FlexLoG(detector.model, lambda depth, intr: side,
                   FlexLoGConfig(collision_filter=False, workspace=[x_cut, 2.0, -2.0, 2.0, -0.05, 0.4]))
-    grasps = det.detect(view.depth, intrinsics, Heatmap(k=16), X_WC=view.X_WC)
-    assert det.last.n_regions == 16  # all 16 peaks inside the workspace, none spent on the brighter side
+    detection = det.detect(view.depth, intrinsics, Heatmap(k=16), X_WC=view.X_WC)
+    grasps = detection.grasps
+    assert detection.n_regions == 16  # all 16 peaks inside the workspace, none spent on the brighter side
     assert len(grasps) > 0 and np.all(grasps.t[:, 0] >= x_cut)
 
 
@@ -158,8 +164,8 @@ def test_detector_loads_from_checkpoints(detector, tmp_path):
     save_log(tmp_path / "log.pt", detector.model)
     save_heatmap(tmp_path / "heatmap.pt", HeatmapNet(HeatmapConfig()))
     loaded = FlexLoG.from_checkpoint(tmp_path / "log.pt", tmp_path / "heatmap.pt", config=detector.config)
-    np.testing.assert_array_equal(loaded.detect(view.depth, intrinsics, COARSE).to_rows(),
-                                  detector.detect(view.depth, intrinsics, COARSE).to_rows())
+    np.testing.assert_array_equal(loaded.detect(view.depth, intrinsics, COARSE).grasps.to_rows(),
+                                  detector.detect(view.depth, intrinsics, COARSE).grasps.to_rows())
     with pytest.raises(CheckpointError, match="missing.pt"):
         FlexLoG.from_checkpoint(tmp_path / "missing.pt")
 
@@ -174,12 +180,12 @@ def test_lazy_collision_check_equals_checking_every_grasp_first(detector):
     results = []
     for block in (1, 7, 100_000):
         d = FlexLoG(detector.model, config=dataclasses.replace(detector.config, check_block=block))
-        results.append(d.detect(view.depth, intrinsics, box).to_rows())
+        results.append(d.detect(view.depth, intrinsics, box).grasps.to_rows())
     assert len(results[0]) > 0
     for rows in results[1:]:
         np.testing.assert_array_equal(rows, results[0])
     d = FlexLoG(detector.model, config=dataclasses.replace(detector.config, max_approach_deg=40.0))
-    grasps = d.detect(view.depth, intrinsics, box)
+    grasps = d.detect(view.depth, intrinsics, box).grasps
     ray = grasps.t / np.linalg.norm(grasps.t, axis=1, keepdims=True)
     assert np.all(np.einsum("ki,ki->k", grasps.approach, ray) >= np.cos(np.deg2rad(40.0)) - 1e-9)
     with pytest.raises(ValueError, match="max_approach_deg"):
@@ -201,12 +207,30 @@ def test_heatmap_guidance_without_a_grasp_falls_back_to_the_uniform_grid():
     table[pixels[:, 1], pixels[:, 0]] = (far > 0.12) & (p_W[:, 2] < 0.005)
     shipped = FlexLoG.pretrained()
     only_heatmap = FlexLoG(shipped.model, lambda depth, intr: table, FlexLoGConfig(fallback_uniform=False))
-    assert len(only_heatmap.detect(view.depth, intrinsics, Heatmap(k=8))) == 0
-    assert only_heatmap.last.reason.startswith("every predicted grasp collides") and not only_heatmap.last.fallback_from
+    first = only_heatmap.detect(view.depth, intrinsics, Heatmap(k=8))
+    assert len(first.grasps) == 0
+    assert first.reason.startswith("every predicted grasp collides") and not first.fallback_from
     det = FlexLoG(shipped.model, lambda depth, intr: table)
-    grasps = det.detect(view.depth, intrinsics, Heatmap(k=8))
-    assert len(grasps) > 0 and det.last.fallback_from.startswith("every predicted grasp collides")
-    assert det.last.n_regions > 100  # the uniform grid's regions
-    assert det.last.timings["total"] > det.last.timings["heatmap_pass"] > 0
-    uniform = FlexLoG(shipped.model).detect(view.depth, intrinsics, Uniform())
+    detection = det.detect(view.depth, intrinsics, Heatmap(k=8))
+    grasps = detection.grasps
+    assert len(grasps) > 0 and detection.fallback_from.startswith("every predicted grasp collides")
+    assert detection.n_regions > 100  # the uniform grid's regions
+    assert detection.timings["total"] > detection.timings["heatmap_pass"] > 0
+    uniform = FlexLoG(shipped.model).detect(view.depth, intrinsics, Uniform()).grasps
     np.testing.assert_array_equal(grasps.to_rows(), uniform.to_rows())
+
+
+def test_both_detectors_implement_the_detection_contract(detector):
+    """FlexLoG and the baseline are GraspDetectors: detect returns a Detection whose reason and timings are the
+    call's own, with no state left on the detector."""
+    from flexlog.baselines import AntipodalDetector
+
+    _, view, intrinsics = rendered_view()
+    empty = Mask(np.zeros_like(view.depth, dtype=bool))
+    for d in (detector, AntipodalDetector()):
+        assert isinstance(d, GraspDetector)
+        none = d.detect(view.depth, intrinsics, empty)
+        some = d.detect(view.depth, intrinsics, COARSE)
+        assert len(none.grasps) == 0 and "empty" in none.reason and none.timings["total"] > 0
+        assert len(some.grasps) > 0 and some.reason == "" and some.timings["total"] > 0
+        assert not any(name.startswith("last") for name in vars(d))

@@ -1,4 +1,5 @@
-"""FlexLoGSystem: driven by FixValue alone, and wired to the station's camera in a diagram."""
+"""GraspDetectorSystem: driven by FixValue alone, wired to the station's camera in a diagram, and serving any
+GraspDetector (FlexLoG, the baseline, a user's own)."""
 
 import numpy as np
 import pytest
@@ -10,12 +11,13 @@ from pydrake.systems.primitives import ConstantValueSource
 from pydrake.systems.sensors import ImageDepth32F, ImageRgba8U
 from rendered import rendered_view
 
+from flexlog.detection import Detection
 from flexlog.detector import FlexLoG
 from flexlog.geometry import Intrinsics
 from flexlog.grasp import GraspSet
 from flexlog.guidance import Click, Mask, Uniform
 from flexlog.model import LocalGraspModel, LoGConfig
-from flexlog.system import FlexLoGSystem
+from flexlog.system import FlexLoGSystem, GraspDetectorSystem
 from station.drive import drive_station
 from station.station import make_station
 
@@ -28,7 +30,7 @@ def detector():
 
 def test_fixed_inputs_give_world_frame_grasps_and_a_heatmap(detector):
     _, view, intrinsics = rendered_view()
-    system = FlexLoGSystem(detector, intrinsics, seed=3)
+    system = GraspDetectorSystem(detector, intrinsics, seed=3)
     context = system.CreateDefaultContext()
     image = ImageDepth32F(intrinsics.width, intrinsics.height)
     image.mutable_data[:, :, 0] = view.depth
@@ -38,7 +40,9 @@ def test_fixed_inputs_give_world_frame_grasps_and_a_heatmap(detector):
     grasps = system.GetOutputPort("grasps_W").Eval(context)
     assert isinstance(grasps, GraspSet) and grasps.frame == "W" and len(grasps) > 0
     expected = detector.detect(view.depth, intrinsics, Uniform(grid_px=40), X_WC=view.X_WC, seed=3)
-    np.testing.assert_allclose(grasps.to_rows(), expected.to_rows())
+    np.testing.assert_allclose(grasps.to_rows(), expected.grasps.to_rows())
+    detection = system.GetOutputPort("detection").Eval(context)
+    assert isinstance(detection, Detection) and detection.grasps is grasps and detection.timings["total"] > 0
     heatmap = system.GetOutputPort("grasp_heatmap").Eval(context)
     assert heatmap.data.max() > 0
     # Target guidance through the same port.
@@ -60,7 +64,7 @@ def test_wired_to_the_station_camera(detector):
     scenario, _, intrinsics = rendered_view()
     builder = DiagramBuilder()
     station = builder.AddNamedSystem("station", make_station(scenario))
-    flexlog = builder.AddNamedSystem("flexlog", FlexLoGSystem(detector, Intrinsics.from_matrix(
+    flexlog = builder.AddNamedSystem("flexlog", GraspDetectorSystem(detector, Intrinsics.from_matrix(
         scenario.camera.intrinsics(), scenario.camera.width, scenario.camera.height)))
     builder.Connect(station.GetOutputPort("camera0.depth_image"), flexlog.GetInputPort("depth_image"))
     builder.Connect(station.GetOutputPort("camera0.X_WC"), flexlog.GetInputPort("X_WC"))
@@ -78,38 +82,54 @@ def test_wired_to_the_station_camera(detector):
     assert np.all((x > -0.4) & (x < 1.1) & (np.abs(y) < 0.85) & (z > -0.02) & (z < 0.3))
 
 
-def test_the_rgb_image_reaches_detectors_that_take_it():
-    """A detector whose `detect` takes `rgb=` gets the connected RGB image (a click's colour edges need it); one
-    without that parameter is called without it."""
+def test_the_rgb_image_reaches_the_detector_and_a_wrong_result_is_named():
+    """The connected RGB image reaches the detector (a click's colour edges need it); a detector whose detect
+    returns something else than a Detection is named in the error."""
     _, view, intrinsics = rendered_view()
 
     class Recording:
-        def __init__(self, takes_rgb):
-            self.calls = []
-            if takes_rgb:
-                self.detect = lambda depth, k, guidance, X_WC=None, seed=0, rgb=None: self._record(rgb)
-            else:
-                self.detect = lambda depth, k, guidance, X_WC=None, seed=0: self._record("none given")
+        def __init__(self, result):
+            self.calls, self.result = [], result
 
-        def _record(self, rgb):
+        def detect(self, depth, intrinsics, guidance=None, X_WC=None, seed=0, rgb=None):
             self.calls.append(rgb)
-            return GraspSet.empty("W")
+            return self.result
 
     rgba = ImageRgba8U(intrinsics.width, intrinsics.height)
     rgba.mutable_data[:, :, :3] = view.rgb
     rgba.mutable_data[:, :, 3] = 255
-    for takes_rgb in (True, False):
-        detector = Recording(takes_rgb)
-        system = FlexLoGSystem(detector, intrinsics)
+
+    def evaluate(detector):
+        system = GraspDetectorSystem(detector, intrinsics)
         context = system.CreateDefaultContext()
         image = ImageDepth32F(intrinsics.width, intrinsics.height)
         image.mutable_data[:, :, 0] = view.depth
         system.GetInputPort("depth_image").FixValue(context, image)
         system.GetInputPort("X_WC").FixValue(context, RigidTransform(view.X_WC))
         system.GetInputPort("rgb_image").FixValue(context, rgba)
-        system.GetOutputPort("grasps_W").Eval(context)
-        assert len(detector.calls) == 1
-        if takes_rgb:
-            np.testing.assert_array_equal(detector.calls[0], view.rgb)
-        else:
-            assert detector.calls[0] == "none given"
+        return system.GetOutputPort("grasps_W").Eval(context)
+
+    good = Recording(Detection(GraspSet.empty("W")))
+    assert len(evaluate(good)) == 0 and len(good.calls) == 1
+    np.testing.assert_array_equal(good.calls[0], view.rgb)
+    with pytest.raises(TypeError, match="Recording.detect must return a flexlog.detection.Detection"):
+        evaluate(Recording(GraspSet.empty("W")))
+    with pytest.raises(TypeError, match="GraspDetector"):
+        GraspDetectorSystem(object(), intrinsics)
+    assert FlexLoGSystem is GraspDetectorSystem
+
+
+def test_the_baselines_reason_reaches_the_port():
+    from flexlog.baselines import AntipodalDetector
+
+    _, view, intrinsics = rendered_view()
+    system = GraspDetectorSystem(AntipodalDetector(), intrinsics)
+    context = system.CreateDefaultContext()
+    image = ImageDepth32F(intrinsics.width, intrinsics.height)
+    image.mutable_data[:, :, 0] = view.depth
+    system.GetInputPort("depth_image").FixValue(context, image)
+    system.GetInputPort("X_WC").FixValue(context, RigidTransform(view.X_WC))
+    system.GetInputPort("guidance").FixValue(context, AbstractValue.Make(Mask(np.zeros_like(view.depth, bool))))
+    assert len(system.GetOutputPort("grasps_W").Eval(context)) == 0
+    assert "mask is empty" in system.GetOutputPort("detection_reason").Eval(context)
+    assert system.GetOutputPort("detection").Eval(context).timings["total"] > 0

@@ -156,14 +156,20 @@ def test_scene_jobs_share_seeds_across_detectors():
     assert all(7 <= j.n_objects <= 9 for j in jobs) and len({j.seed for j in jobs}) == 9
 
 
-class _Report:
-    def __init__(self, outcome, reason="", grasp=None):
-        self.outcome, self.reason, self.grasp = outcome, reason, grasp or []
+def _Report(outcome, reason="", grasp=None):
+    from planning.pick import AttemptReport
+
+    return AttemptReport(attempt=0, outcome=outcome, reason=reason, grasp=grasp)
 
 
 def test_judge_outcomes():
+    from planning.pick import ExecutedGrasp
+
     pos = {"a": np.array([0.5, 0.0, 0.02]), "b": np.array([0.6, 0.1, 0.02])}
-    grasp_on_a = [0.0] * 13 + [0.5, 0.0, 0.02, -1.0]
+    X = np.eye(4)
+    X[:3, 3] = [0.5, 0.0, 0.02]
+    grasp_on_a = ExecutedGrasp(X, width=0.05, height=0.02, depth=0.03, detected_depth=0.02, score=0.9)
+    assert grasp_on_a.to_row() == [0.9, 0.05, 0.02, 0.03, 1, 0, 0, 0, 1, 0, 0, 0, 1, 0.5, 0.0, 0.02, -1.0]
     table = {"a": "table", "b": "table"}
     a_in = {"a": "bin", "b": "table"}
     assert judge(_Report("released", grasp=grasp_on_a), table, a_in, pos, None) == ("success", "", "a")

@@ -52,7 +52,7 @@ def test_pretrained_detector_finds_good_grasps_on_a_rendered_scene():
     assert not np.allclose(anchors, np.degrees(initial_anchors(7)), atol=0.5)  # shifted during training
     scenario, view, intrinsics = rendered_view()
     detector.config.workspace = station_workspace(scenario)
-    grasps = detector.detect(view.depth, intrinsics, Heatmap(k=48), X_WC=view.X_WC, seed=0)
+    grasps = detector.detect(view.depth, intrinsics, Heatmap(k=48), X_WC=view.X_WC, seed=0).grasps
     assert len(grasps) >= 10 and np.all(np.diff(grasps.score) <= 1e-9)
     result = summarize([evaluate_scene(grasps, scene_objects(view))])
     assert result["AP"] > 0.25, result  # an untrained network scores 0
@@ -65,7 +65,7 @@ def test_pretrained_detector_finds_good_grasps_on_a_rendered_scene():
     assert heat[on_objects].mean() > 3 * heat[~on_objects].mean()
     # Mask guidance keeps to the target.
     target = view.visible_objects()[0]
-    target_grasps = detector.detect(view.depth, intrinsics, Mask(view.label == target.label), X_WC=view.X_WC)
+    target_grasps = detector.detect(view.depth, intrinsics, Mask(view.label == target.label), X_WC=view.X_WC).grasps
     assert len(target_grasps) >= 1
 
 

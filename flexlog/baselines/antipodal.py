@@ -1,7 +1,8 @@
 """Analytic antipodal grasp sampler: the no-learning baseline that FlexLoG is compared against.
 
     detector = AntipodalDetector()
-    grasps_W = detector.detect(depth, intrinsics, X_WC=X_WC)   # ranked GraspSet; detector.last_timings per stage
+    detection = detector.detect(depth, intrinsics, X_WC=X_WC)  # flexlog.detection.Detection
+    detection.grasps, detection.reason, detection.timings      # ranked GraspSet, why none, seconds per stage
 
 The classic hand-written sampler (as in the MIT manipulation course's clutter clearing: sample points on the
 objects, estimate the surface normals, close the jaws along them, turn the gripper about the closing axis, reject
@@ -76,6 +77,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
+from flexlog.detection import Detection
 from flexlog.geometry import DepthError, Intrinsics, check_depth, project, valid_depth_mask
 from flexlog.grasp import DEFAULT_HEIGHT, GraspSet, nms_checked
 from flexlog.gripper import GripperModel, PointChecker, collides_with_plane, gripper_boxes
@@ -186,11 +188,11 @@ class AntipodalConfig:
 
 
 class AntipodalDetector:
-    """Ranked antipodal grasps from one depth image (plain Python; no learning, no Drake).
+    """Ranked antipodal grasps from one depth image (plain Python; no learning, no Drake), a
+    `flexlog.detection.GraspDetector`.
 
-    `last_timings`: seconds per stage of the latest `detect` (guidance, cloud: smoothing, voxels and table plane;
-    normals: objects and height map; sampling: seeds, chords and candidates; collision; nms; total);
-    `last_reason`: why it returned no grasp ("" otherwise).
+    The timings of its `Detection` are per stage: guidance, cloud (smoothing, voxels and table plane), normals
+    (objects and height map), sampling (seeds, chords and candidates), collision, nms and total.
     """
 
     def __init__(self, config: AntipodalConfig | None = None, gripper: GripperModel | None = None):
@@ -200,14 +202,12 @@ class AntipodalDetector:
         if self.config.palm_clearance >= self.gripper.back:
             raise ValueError(f"AntipodalConfig.palm_clearance must be < the gripper's back ({self.gripper.back} m), "
                              f"got {self.config.palm_clearance!r}")
-        self.last_timings: dict[str, float] = {}
-        self.last_reason = ""
 
     def detect(self, depth: np.ndarray, intrinsics: Intrinsics, guidance: GuidanceRequest | None = None,
                X_WC: np.ndarray | None = None, seed: int = 0, max_grasps: int = 100,
-               rgb: np.ndarray | None = None) -> GraspSet:
+               rgb: np.ndarray | None = None) -> Detection:
         """Grasps ranked by descending score, in the camera frame, or the world frame when `X_WC` (4x4, the camera
-        pose in the world) is given.
+        pose in the world) is given, with the reason when there is none and the timings (a `Detection`).
 
         depth: (H, W) float32 metres (0 / NaN / inf = no return), matching `intrinsics`. guidance: Uniform() by
         default; Heatmap behaves like Uniform here; Click / Box / Mask (target-oriented) restrict seeds and results
@@ -216,7 +216,6 @@ class AntipodalDetector:
         """
         cfg = self.config
         timings: dict[str, float] = {}
-        self.last_timings, self.last_reason = timings, ""
         start = clock = time.perf_counter()
 
         def lap(name: str) -> None:
@@ -237,12 +236,11 @@ class AntipodalDetector:
         if not valid.any():
             raise DepthError("depth image has no valid pixel (all 0, NaN or inf)")
 
-        def finish(grasps: GraspSet, reason: str = "") -> GraspSet:
-            self.last_reason = reason
+        def finish(grasps: GraspSet, reason: str = "") -> Detection:
             for name in ("cloud", "normals", "sampling", "collision", "nms"):
                 timings.setdefault(name, 0.0)
             timings["total"] = time.perf_counter() - start
-            return grasps.transformed(X_WC, "W") if X_WC is not None else grasps
+            return Detection(grasps.transformed(X_WC, "W") if X_WC is not None else grasps, reason, timings)
 
         raw = depth
         if cfg.smoothing_px > 0:
