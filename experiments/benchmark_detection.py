@@ -38,10 +38,9 @@ from flexlog.detector import SHIPPED_HEATMAP, SHIPPED_LOG, FlexLoG
 from flexlog.evaluation import SceneObjects, evaluate_physical, evaluate_scene, scene_point_cloud, toap
 from flexlog.geometry import Intrinsics
 from flexlog.guidance import Heatmap, Mask, Uniform
-from station.clutter import resolve_clutter
+from station.clutter import resolve_clutter, scene_for
 from station.render import RenderedView, render_scene
 from station.scenario import load_scenario
-from station.scene import scene_for
 
 SPLITS = ("seen", "similar", "novel", "ycb")
 

@@ -27,9 +27,9 @@ from planning.ompl_planner import PlannerConfig, plan
 from planning.pick import first_valid_configuration
 from planning.timing import TimingConfig, retime
 from station import ur5e
+from station.clutter import scene_for
 from station.render import render_scene
 from station.scenario import load_scenario
-from station.scene import scene_for
 
 PREGRASP = 0.08
 

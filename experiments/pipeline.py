@@ -24,9 +24,9 @@ from flexlog.geometry import Intrinsics
 from flexlog.guidance import GuidanceRequest, Heatmap, Uniform
 from flexlog.system import GraspDetectorSystem
 from planning.pick import PickAndPlaceController, PickConfig
-from station.clutter import resolve_clutter
+from station.clutter import resolve_clutter, scene_for
 from station.scenario import Scenario
-from station.scene import Scene, scene_for
+from station.scene import Scene
 from station.station import StationParts, make_station_with_parts
 
 DETECTORS = ("flexlog", "antipodal")

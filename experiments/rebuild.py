@@ -36,8 +36,8 @@ def rebuild(run: Path, key: str) -> dict:
     from flexlog.geometry import Intrinsics
     from planning.collision import points_from_depth
     from planning.contact import surface_points
+    from station.clutter import scene_for
     from station.render import render_scene
-    from station.scene import scene_for
 
     config = load_config(file=str(run / "config.yaml"))
     job = next((j for j in scene_jobs(config) if j.key == key), None)

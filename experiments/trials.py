@@ -50,8 +50,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+from pydrake.common.yaml import yaml_dump_typed
 
+from flexlog.config import load_typed
 from planning.pick import PickConfig
 from station.scenario import ClutterConfig, ObjectsConfig
 from station.station import TABLE_CENTRE_XY, TABLE_HALF_XY
@@ -196,20 +197,12 @@ def load_config(file: str | None = None, text: str | None = None, **overrides) -
     """TrialsConfig from defaults, then `file`, then `text` (YAML), then the non-None `overrides`; validated.
     `overrides` are top-level fields, or the shortcuts `split`, `mesh_dir` and `planner` (`MOVED_KEYS`), which
     set their nested fields."""
-    config = TrialsConfig()
-    try:
-        if file:
-            if not Path(file).is_file():
-                raise TrialsConfigError(f"config file not found: {file}")
-            _check_keys(Path(file).read_text(), file)
-            config = yaml_load_typed(schema=TrialsConfig, filename=file, defaults=config)
-        if text:
-            _check_keys(text, "config text")
-            config = yaml_load_typed(schema=TrialsConfig, data=text, defaults=config)
-    except TrialsConfigError:
-        raise
-    except Exception as e:  # the loader names the bad key
-        raise TrialsConfigError(f"bad trials config: {e}") from e
+    for source, where in ((file, "file"), (text, "text")):
+        if source and where == "text":
+            _check_moved(source, "config text")
+        elif source and Path(source).is_file():
+            _check_moved(Path(source).read_text(), str(source))
+    config = load_typed(TrialsConfig, file=file or None, text=text, error=TrialsConfigError, what="trials config")
     changes = {k: v for k, v in overrides.items() if v is not None}
     for key in sorted(set(changes) & set(MOVED_KEYS)):
         try:
@@ -219,38 +212,17 @@ def load_config(file: str | None = None, text: str | None = None, **overrides) -
     return dataclasses.replace(config, **changes).validate()
 
 
-def _check_keys(text: str, where: str) -> None:
-    """A TrialsConfigError naming each key of the YAML `text` that TrialsConfig lacks by its full path (the typed
-    loader names only the last part), and the new key of one that moved (`MOVED_KEYS`)."""
+def _check_moved(text: str, where: str) -> None:
+    """A TrialsConfigError naming the new key of each top-level key that moved into the nested config."""
     import yaml  # PyYAML ships with pydrake's dependencies
 
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError:
-        return  # the typed loader reports it
+        return  # the loader reports it
     moved = [k for k in MOVED_KEYS if isinstance(data, dict) and k in data]
     if moved:
         raise TrialsConfigError(f"{where}: " + "; ".join(f"`{k}` is now `{MOVED_KEYS[k]}`" for k in moved))
-    unknown = _unknown_keys(data, TrialsConfig, "")
-    if unknown:
-        raise TrialsConfigError(f"bad trials config ({where}): unknown key(s) " + "; ".join(unknown))
-
-
-def _unknown_keys(data, schema, prefix: str) -> list[str]:
-    """'path (known: ...)' for each key of the mapping `data` that is not a field of the dataclass `schema`,
-    looking into nested dataclass fields."""
-    import typing
-
-    if not isinstance(data, dict) or not dataclasses.is_dataclass(schema):
-        return []
-    types = typing.get_type_hints(schema)
-    found = []
-    for key, value in data.items():
-        if key not in types:
-            found.append(f"`{prefix}{key}` (known: {', '.join(types)})")
-        else:
-            found += _unknown_keys(value, types[key], f"{prefix}{key}.")
-    return found
 
 
 def _replace_nested(config, path: list[str], value):
@@ -417,10 +389,9 @@ def _simulate(config, job, scene_dir: Path, base: dict, records: list, emit, use
 
     from experiments.clicker import ScriptedClicker
     from experiments.pipeline import PipelineConfig, build_pipeline
-    from station.clutter import resolve_clutter
+    from station.clutter import resolve_clutter, scene_for
     from station.meshcat_tools import save_replay
     from station.object_bodies import limit_spin
-    from station.scene import scene_for
 
     scenario = scenario_for(config, job)
     t0 = time.perf_counter()
@@ -653,7 +624,7 @@ def _append_while_parent(path: Path, record: dict, parent: int) -> None:
 
 def _worker(args) -> list[dict]:
     config_text, job, out, replay, workers, parent = args
-    config = yaml_load_typed(schema=TrialsConfig, data=config_text, defaults=TrialsConfig())
+    config = load_typed(TrialsConfig, text=config_text, error=TrialsConfigError)
     results = Path(out) / "results.jsonl"
     import torch
 
@@ -750,7 +721,7 @@ def _run_ray(config, jobs, out: Path, address: str, results: Path, tally) -> Non
 
         from experiments.pipeline import torch_threads
 
-        cfg = yaml_load_typed(schema=TrialsConfig, data=text, defaults=TrialsConfig())
+        cfg = load_typed(TrialsConfig, text=text, error=TrialsConfigError)
         torch.set_num_threads(torch_threads(cfg.guidance, workers=os.cpu_count() or 1))  # one core per task
         with tempfile.TemporaryDirectory() as tmp:  # the node writes locally; records and files come back
             records = run_scene(cfg, job, Path(tmp), use_meshcat=cfg.replay)

@@ -32,10 +32,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+from pydrake.common.yaml import yaml_dump_typed
 
 from flexlog.anchors import AnchorShifter, anchor_targets
 from flexlog.checkpoint import atomic_torch_save, load_log, save_log
+from flexlog.config import load_typed
 from flexlog.heatmap_net import HeatmapConfig, HeatmapNet, heatmap_loss, save_heatmap
 from flexlog.loss import LOSS_TERMS, LoGLoss, LoGTargets, LossWeights
 from flexlog.model import LocalGraspModel, LoGConfig
@@ -140,12 +141,7 @@ class TrainConfig:
 
 def load_config(file: str | None = None, text: str | None = None) -> TrainConfig:
     """TrainConfig from defaults, then `file`, then `text` (YAML); validated (unknown keys are an error)."""
-    config = TrainConfig()
-    if file:
-        config = yaml_load_typed(schema=TrainConfig, filename=file, defaults=config)
-    if text:
-        config = yaml_load_typed(schema=TrainConfig, data=text, defaults=config)
-    return config.validate()
+    return load_typed(TrainConfig, file=file, text=text, what="training config").validate()
 
 
 # ----------------------------------------------------------------------------------------------------------- data

@@ -20,11 +20,12 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.trajectories import PiecewisePolynomial
 
 from station import images
+from station.clutter import scene_for
 from station.drive import drive_station
 from station.kinematics import solve_tool_pose
 from station.meshcat_tools import save_replay, start_meshcat
 from station.scenario import Scenario, dump_scenario, load_scenario
-from station.scene import save_scene, scene_for
+from station.scene import save_scene
 from station.station import make_station_with_parts
 
 # Tool positions (world, m; tool pointing down) the demo moves through after exercising the gripper.

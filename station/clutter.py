@@ -32,10 +32,11 @@ from pydrake.systems.framework import DiagramBuilder
 from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
+from station.environment import BIN_INNER, TABLE_CENTRE_XY, TABLE_HALF_XY, X_WBIN, add_environment
 from station.object_bodies import add_object
 from station.objects import ObjectModel
 from station.scenario import AUTO_BOX_SIZE, AUTO_EXTENT, ClutterConfig, Scenario, ScenarioError
-from station.scene import Scene, choose_objects
+from station.scene import Scene, choose_objects, load_scene
 
 MAX_POURS = 4
 PUT_BACK_ROUNDS = 2  # objects still outside after the pours are put back by hand at most this often
@@ -131,8 +132,6 @@ def region_fits(scenario: Scenario):
     """A test `fits(ex, ey)` of a region of extent (ex, ey) around `clutter.center`: on the table, in the camera's
     view of it (both `REGION_MARGIN` inside), past the bin's +x wall (the robot's base is behind it) by that much,
     its corners within `REACH` of the robot's base, and no side over MAX_EXTENT."""
-    from station.station import BIN_INNER, TABLE_CENTRE_XY, TABLE_HALF_XY, X_WBIN
-
     centre = np.asarray(scenario.clutter.center, float)
     table_lo = np.subtract(TABLE_CENTRE_XY, TABLE_HALF_XY) + REGION_MARGIN
     table_hi = np.add(TABLE_CENTRE_XY, TABLE_HALF_XY) - REGION_MARGIN
@@ -304,8 +303,6 @@ class _Settler:
     """A physics-only plant (table, bin, objects) that drops and settles objects."""
 
     def __init__(self, models: list[ObjectModel], scenario: Scenario):
-        from station.station import add_environment
-
         self._scenario = scenario
         builder = DiagramBuilder()
         plant_config = copy.copy(scenario.plant)
@@ -396,3 +393,10 @@ def _zero_velocity():
     from pydrake.multibody.math import SpatialVelocity
 
     return SpatialVelocity(np.zeros(3), np.zeros(3))
+
+
+def scene_for(scenario: Scenario) -> Scene:
+    """The scenario's settled scene: loaded from `clutter.scene_file`, or generated and settled."""
+    if scenario.clutter.scene_file:
+        return load_scene(scenario.clutter.scene_file)
+    return generate_scene(scenario)

@@ -1,4 +1,4 @@
-"""The station's configuration: one `Scenario` dataclass, loaded from YAML with `yaml_load_typed`.
+"""The station's configuration: one `Scenario` dataclass, loaded from YAML (`flexlog.config.load_typed`).
 
 Named scenarios live in `station/scenarios.yaml`; `load_scenario(name=..., file=..., text=...)` resolves a named
 scenario and applies YAML overrides on top (unknown keys are errors). Do not add
@@ -12,10 +12,11 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
-from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+from pydrake.common.yaml import yaml_dump_typed
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.plant import MultibodyPlantConfig
 
+from flexlog.config import load_typed
 from station.depth_noise import DepthNoiseConfig
 
 # UR5e home: arm raised over the table, tool pointing down, out of the camera's view of the workspace.
@@ -287,23 +288,10 @@ def load_scenario(name: str | None = None, file: str | Path | None = None, text:
     scenario = Scenario()
     if name is not None or file is not None:
         path = Path(file) if file is not None else scenarios_file()
-        if not path.is_file():
-            raise ScenarioError(f"scenario file not found: {path}")
-        if name is not None and name not in scenario_names(path):
-            raise ScenarioError(f"no scenario named {name!r} in {path}; available: {scenario_names(path)}")
-        try:
-            scenario = yaml_load_typed(schema=Scenario, filename=str(path), child_name=name, defaults=scenario)
-        except ScenarioError:
-            raise
-        except Exception as e:  # the loader's messages name the key; keep them
-            raise ScenarioError(f"bad scenario {name!r} in {path}: {e}") from e
+        scenario = load_typed(Scenario, file=path, child_name=name, defaults=scenario, error=ScenarioError,
+                              what="scenario")
     if text:
-        try:
-            scenario = yaml_load_typed(schema=Scenario, data=text, defaults=scenario)
-        except ScenarioError:
-            raise
-        except Exception as e:
-            raise ScenarioError(f"bad scenario override {text!r}: {e}") from e
+        scenario = load_typed(Scenario, text=text, defaults=scenario, error=ScenarioError, what="scenario override")
     validate(scenario)
     return scenario
 

@@ -12,11 +12,12 @@ from pathlib import Path
 
 import numpy as np
 from pydrake.common.eigen_geometry import Quaternion
-from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+from pydrake.common.yaml import yaml_dump_typed
 from pydrake.math import RigidTransform
 
+from flexlog.config import load_typed
 from station.objects import ObjectModel, library, user_mesh
-from station.scenario import ObjectsConfig, Scenario, ScenarioError
+from station.scenario import ObjectsConfig, ScenarioError
 
 
 @dataclass
@@ -71,13 +72,7 @@ def save_scene(scene: Scene, path: str | Path) -> Path:
 
 
 def load_scene(path: str | Path) -> Scene:
-    path = Path(path)
-    if not path.is_file():
-        raise ScenarioError(f"scene file not found: {path}")
-    try:
-        return yaml_load_typed(schema=Scene, filename=str(path))
-    except Exception as e:
-        raise ScenarioError(f"bad scene file {path}: {e}") from e
+    return load_typed(Scene, file=path, error=ScenarioError, what="scene")
 
 
 def choose_objects(config: ObjectsConfig, seed: int) -> list[SceneObject]:
@@ -179,12 +174,3 @@ def _summary(name: str) -> dict:
                 "mass_source": source}
     o = library.make_object(name)
     return {"mass": o.mass, "repairs": list(o.repairs), "source": "procedural", "mass_source": "density x volume"}
-
-
-def scene_for(scenario: Scenario) -> Scene:
-    """The scenario's settled scene: loaded from `clutter.scene_file`, or generated and settled."""
-    if scenario.clutter.scene_file:
-        return load_scene(scenario.clutter.scene_file)
-    from station.clutter import generate_scene
-
-    return generate_scene(scenario)

@@ -23,19 +23,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from pydrake.geometry import (
-    Box,
-    GeometryInstance,
-    IllustrationProperties,
     Meshcat,
     MeshcatVisualizer,
     MeshcatVisualizerParams,
-    Rgba,
     Role,
     SceneGraph,
 )
 from pydrake.math import RigidTransform
 from pydrake.multibody.parsing import Parser
-from pydrake.multibody.plant import AddMultibodyPlant, CoulombFriction, MultibodyPlant
+from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant
 from pydrake.multibody.tree import ModelInstanceIndex, PdControllerGains, RigidBody, SpatialInertia
 from pydrake.systems.controllers import InverseDynamics
 from pydrake.systems.framework import Diagram, DiagramBuilder
@@ -43,48 +39,24 @@ from pydrake.systems.primitives import MatrixGain, StateInterpolatorWithDiscrete
 
 from station import gripper_model, ur5e
 from station.camera import CameraSystems, add_camera
+from station.clutter import scene_for
+from station.environment import (  # noqa: F401 (the cell's sizes, also importable from here)
+    BIN_INNER,
+    BIN_URL,
+    FLOOR_Z,
+    TABLE_CENTRE_XY,
+    TABLE_HALF_XY,
+    TABLE_URL,
+    X_WBIN,
+    add_environment,
+    add_floor,
+    make_parser,
+)
 from station.gripper import FINGER_KD, FINGER_KP, GripperDriver
 from station.object_bodies import add_object
 from station.objects import ObjectModel
 from station.scenario import Scenario
-from station.scene import Scene, scene_for
-
-TABLE_URL = "package://station/models/environment/table.sdf"
-BIN_URL = "package://station/models/environment/bin.sdf"
-X_WBIN = RigidTransform([0.0, -0.48, 0.0])  # drop bin beside the robot, on the table
-FLOOR_Z = -0.75  # the floor under the table (m): what falls off the table comes to rest there
-BIN_INNER = (0.26, 0.30, 0.10)  # inner x, y extents and wall height (m), as in bin.sdf
-TABLE_CENTRE_XY = (0.35, 0.0)  # the table top's centre and half sizes (m), as in table.sdf; its top is z = 0
-TABLE_HALF_XY = (0.7, 0.8)
-
-
-def make_parser(plant: MultibodyPlant) -> Parser:
-    """A parser resolving `package://station/...` that works offline (see `ur5e.make_parser`)."""
-    return ur5e.make_parser(plant)
-
-
-def add_environment(plant: MultibodyPlant, parser: Parser | None = None) -> tuple[ModelInstanceIndex, ...]:
-    """Welds the table (top surface at z = 0) and the drop bin into `plant`."""
-    parser = parser or make_parser(plant)
-    (table,) = parser.AddModels(url=TABLE_URL)
-    plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("top", table),
-                     RigidTransform([*TABLE_CENTRE_XY, -0.025]))
-    (bin_,) = parser.AddModels(url=BIN_URL)
-    plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("bin_body", bin_), X_WBIN)
-    add_floor(plant)
-    return table, bin_
-
-
-def add_floor(plant: MultibodyPlant) -> None:
-    """The floor: a 4 m x 4 m slab whose top is at FLOOR_Z, for collisions and Meshcat (no perception role, so the
-    camera's images are those of a room whose floor is out of its range)."""
-    X_WF, shape = RigidTransform([0.35, 0.0, FLOOR_Z - 0.05]), Box(4.0, 4.0, 0.1)
-    plant.RegisterCollisionGeometry(plant.world_body(), X_WF, shape, "floor", CoulombFriction(0.6, 0.6))
-    slab = GeometryInstance(X_WF, shape, "floor_visual")
-    illustration = IllustrationProperties()
-    illustration.AddProperty("phong", "diffuse", Rgba(0.55, 0.55, 0.58, 1.0))
-    slab.set_illustration_properties(illustration)
-    plant.RegisterVisualGeometry(plant.world_body(), slab)
+from station.scene import Scene
 
 
 def add_robot(plant: MultibodyPlant, parser: Parser | None = None) -> tuple[ModelInstanceIndex, ModelInstanceIndex]:

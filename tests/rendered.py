@@ -3,9 +3,9 @@
 from functools import lru_cache
 
 from flexlog.geometry import Intrinsics
+from station.clutter import scene_for
 from station.render import render_scene
 from station.scenario import load_scenario
-from station.scene import scene_for
 
 
 @lru_cache(maxsize=1)

@@ -8,9 +8,9 @@ from flexlog.data.annotate import AnnotationConfig
 from flexlog.data.labels import LabelConfig, object_grasps_for, scene_labels
 from flexlog.geometry import invert
 from flexlog.gripper import check_grasps, collides_with_plane
+from station.clutter import scene_for
 from station.render import render_scene
 from station.scenario import load_scenario
-from station.scene import scene_for
 
 SMALL = AnnotationConfig(n_points=40, n_views=20)
 CONFIG = LabelConfig()

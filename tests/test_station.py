@@ -12,11 +12,11 @@ from pydrake.systems.sensors import ImageDepth32F, ImageLabel16I, ImageRgba8U
 from pydrake.trajectories import PiecewisePolynomial
 
 from station import images
-from station.clutter import KEEP_MARGIN, clutter_region, generate_scene
+from station.clutter import KEEP_MARGIN, clutter_region, generate_scene, scene_for
 from station.drive import drive_station
 from station.kinematics import solve_tool_pose
 from station.scenario import Scenario, ScenarioError, load_scenario
-from station.scene import Scene, SceneObject, load_scene, save_scene, scene_for
+from station.scene import Scene, SceneObject, load_scene, save_scene
 from station.station import make_station, make_station_with_parts
 
 EMPTY = Scene(objects=[], settled=True)

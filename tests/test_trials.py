@@ -136,7 +136,7 @@ def test_bad_configs_fail_before_any_simulation(tmp_path):
         load_config(planner="NoSuchPlanner")
     with pytest.raises(TrialsConfigError, match="checkpoint not found"):
         load_config(log_checkpoint=str(tmp_path / "nope.pt"))
-    with pytest.raises(TrialsConfigError, match="bad trials config"):
+    with pytest.raises(TrialsConfigError, match="trials config text: unknown key.s. `typo`"):
         load_config(text="{scenes: 2, typo: 1}")
     with pytest.raises(TrialsConfigError, match="config file not found"):
         load_config(file=str(tmp_path / "none.yaml"))

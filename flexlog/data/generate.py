@@ -27,8 +27,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+from pydrake.common.yaml import yaml_dump_typed
 
+from flexlog.config import load_typed
 from flexlog.data.annotate import AnnotationConfig
 from flexlog.loss import LoGTargets
 from flexlog.regions import RegionConfig
@@ -127,11 +128,7 @@ def _check(condition: bool, message: str) -> None:
 
 def load_config(file: str | None = None, text: str | None = None, **overrides) -> DatagenConfig:
     """DatagenConfig from defaults, then `file`, then `text` (YAML), then the non-None `overrides`."""
-    config = DatagenConfig()
-    if file:
-        config = yaml_load_typed(schema=DatagenConfig, filename=file, defaults=config)
-    if text:
-        config = yaml_load_typed(schema=DatagenConfig, data=text, defaults=config)
+    config = load_typed(DatagenConfig, file=file, text=text, what="data config")
     changes = {k: v for k, v in overrides.items() if v is not None}
     return validated(dataclasses.replace(config, **changes))
 
@@ -212,8 +209,8 @@ def generate_scene(config: DatagenConfig, scene: int) -> dict[str, np.ndarray]:
     from flexlog.anchors import initial_anchors
     from flexlog.data.labels import object_grasps_for, scene_labels
     from flexlog.data.regional import heatmap_sample, make_samples
+    from station.clutter import scene_for
     from station.render import render_scene
-    from station.scene import scene_for
 
     scenario = scenario_for(config, scene)
     seed = scenario.seed
@@ -295,7 +292,7 @@ def _empty_shard() -> dict[str, np.ndarray]:
 
 def _worker(args) -> dict:
     config_text, out, shard = args
-    config = yaml_load_typed(schema=DatagenConfig, data=config_text, defaults=DatagenConfig())
+    config = load_typed(DatagenConfig, text=config_text, what="data config")
     return generate_shard(config, Path(out), shard)
 
 
