@@ -52,7 +52,7 @@ class FlexLoGConfig:
     # ~25k); 20 x max_grasps leaves NMS plenty to choose from.
     max_candidates: int = 2000
     collision_filter: bool = True
-    collision_stride: int = 2  # use every n-th pixel's point (rows and columns) for the collision check (2: 4x faster)
+    collision_stride: int = 2  # use every n-th pixel's point (rows and columns) for the collision check
     check_block: int = 64  # grasps point-checked at once, in score order, inside the NMS walk
     # Grasps whose approach turns more than this from the camera's ray to their centre are dropped: their fingers
     # and palm would go where the camera cannot see (180: keep all).
@@ -152,15 +152,14 @@ class FlexLoG:
         plane = None
         if cfg.support_plane and sparse is not None:
             # The plane from every 32nd point of the sparse cloud: a table holds tens of thousands of points, and
-            # the thinned fit gives the same plane several times faster (docs/benchmarks.md). The collision filter
-            # and a click's segment both use it.
+            # a thinned fit finds the same plane. The collision filter and a click's segment both use it.
             plane = fit_support_plane(sparse[::32], cfg.plane_threshold, rng=np.random.default_rng(seed))
         lap("cloud")
         max_centres = None if isinstance(guidance, Uniform) else cfg.max_regions
         allowed = None
         if cfg.workspace and X_WC is not None and isinstance(guidance, MASKABLE):  # the budget goes inside it
             allowed = valid_depth_mask(depth)  # depth_to_points lists these pixels in row-major order
-            allowed[allowed] = _in_workspace(points_C, X_WC, cfg.workspace)  # (a mask write: 5x the scatter's speed)
+            allowed[allowed] = _in_workspace(points_C, X_WC, cfg.workspace)  # a mask write, not a scatter
         centres = select_centres(guidance, depth, intrinsics, heatmap_model=self.heatmap_model,
                                  max_centres=max_centres, seed=seed, rgb=rgb, allowed=allowed, plane=plane)
         if cfg.workspace and X_WC is not None and len(centres.points_C):
@@ -256,8 +255,8 @@ class FlexLoG:
             nonlocal seconds
             if not checked[j]:
                 start = time.perf_counter()
-                # The next check_block grasps still alive from j on (the suppressed ones are never needed: on 8
-                # novel scenes about 340 of 630 candidates checked, against 600 for the next ones in score order).
+                # The next check_block grasps still alive from j on: the ones NMS already suppressed are never
+                # needed.
                 block = j + np.flatnonzero(alive[j:] & ~checked[j:])[:cfg.check_block]
                 check = checker.check(sorted_grasps.take(block), min_between=cfg.min_between)
                 free[block] = ~check.collides & ~check.empty
@@ -271,7 +270,7 @@ class FlexLoG:
 
 def _stride_mask(pixels: np.ndarray, s: int) -> np.ndarray:
     """(N,) bool: the points whose pixel's row and column are multiples of s."""
-    if s & (s - 1) == 0:  # a power of two: a bit test (4x faster than %)
+    if s & (s - 1) == 0:  # a power of two: a bit test, cheaper than %
         return ((pixels[:, 0] | pixels[:, 1]) & (s - 1)) == 0
     return (pixels[:, 0] % s == 0) & (pixels[:, 1] % s == 0)
 

@@ -88,11 +88,11 @@ def depth_to_points(depth: np.ndarray, intrinsics: Intrinsics) -> tuple[np.ndarr
     row_counts = np.count_nonzero(valid, axis=1)
     if row_counts.sum() == 0:
         raise DepthError("depth image has no valid pixel (all 0, NaN or inf)")
-    # `backproject` in float32 with per-column / per-row factors: 3x faster, within 1e-7 m of it.
+    # `backproject` in float32 with per-column / per-row factors (within 1e-7 m of it).
     k = intrinsics
     x_factor = ((np.arange(k.width) - k.cx) / k.fx).astype(np.float32)
     y_factor = ((np.arange(k.height) - k.cy) / k.fy).astype(np.float32)
-    if compiled.enabled():  # the same numbers in one pass (3x faster again)
+    if compiled.enabled():  # the same numbers in one pass
         return compiled.backproject_valid(np.ascontiguousarray(depth), x_factor, y_factor, row_counts)
     v, u = np.nonzero(valid)
     z = depth[v, u]

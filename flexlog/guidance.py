@@ -102,16 +102,12 @@ class Click:
 
     pixels: tuple[tuple[int, int], ...]
     # Many centres spread over 40 px: flat objects whose few grasps near the click all touch the table or a
-    # neighbour still get one further out (evidence: docs/decisions.md, "Click guidance").
+    # neighbour still get one further out (docs/decisions.md, "Click guidance").
     radius_px: int = 40
     per_click: int = 48
     # CIELAB a* / b* step between neighbours that ends the segment, when an RGB image comes with the depth (None:
-    # depth only). Chroma, not lightness: shading changes lightness across one object. On the first views of the 18
-    # novel-object trial scenes, a click on each visible object's graspable pixel (145 clicks): the segment of
-    # depth alone ran into another object in 48 clicks, also without the table in 41; with colour steps of 8, in
-    # 1 (4 pixels), keeping 95 % of the target pixels of the segment without the table (at 14: 7 clicks). With
-    # Gaussian noise of 4 levels added to each RGB channel (the simulated camera's colour has none), in 0,
-    # keeping 98 % of the noise-free target pixels.
+    # depth only). Chroma, not lightness: shading changes lightness across one object. Depth alone lets the
+    # segment run into a touching neighbour (docs/decisions.md, "A click's segment stops at colour edges").
     colour_step: float | None = 8.0
 
     def __post_init__(self):

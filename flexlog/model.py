@@ -246,8 +246,8 @@ class _GroupStage(nn.Module):
         g = self.neighbour(f * self.alpha)  # (K, n, C_out)
         c_out = g.shape[-1]
         if not g.requires_grad and g.device.type == "cpu" and g.dtype == torch.float32 and compiled.enabled():
-            # The compiled max-pool (inference only: it has no backward): 1.3-1.8x faster than the gather below
-            # on the first two stages of 48 regions (0.96 against 1.71 ms, 0.65 against 0.87 ms).
+            # The compiled max-pool (inference only: it has no backward) skips the (K, n, k, C) gather below
+            # (docs/benchmarks.md, "Detection speed").
             g_max = torch.from_numpy(compiled.gather_max(np.ascontiguousarray(g.numpy()), neighbours.numpy()))
         else:
             flat = (neighbours + (torch.arange(K, device=f.device) * n).view(K, 1, 1)).reshape(-1)

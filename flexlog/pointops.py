@@ -80,7 +80,7 @@ def thin(points: np.ndarray, keep: int) -> np.ndarray:
 # Farthest point sampling
 
 
-_FPS_CPU_ENTRIES = 49152  # (rows x points) per numpy FPS pass; 96 rows of 512 measured best on 2 cores
+_FPS_CPU_ENTRIES = 49152  # (rows x points) per numpy FPS pass: 96 rows of 512, small enough to stay in cache
 
 
 def farthest_point_sample(points: torch.Tensor, m: int, start: str | int | torch.Tensor = "first",

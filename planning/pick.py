@@ -53,17 +53,12 @@ class PickConfig:
     # went into the bin are tried last: the same view gives the same detection, and the same grasp fails again.
     avoid_failed_distance: float = 0.02
     avoid_failed_angle_deg: float = 30.0
-    # Each grasp is executed up to `extra_depth` deeper than detected (the fingertips further along the approach,
-    # the grasp point kept), as far as keeps the fingertips `table_band` above the table, when the deeper gripper's
-    # approach and lift sweep through no observed point; otherwise as detected. The detector's 1 cm depth (chosen
-    # for its benchmark AP, which counts a graze of the scene as a failed grasp) touches an object with the last
-    # centimetre of the 3.8 cm pads only: grasps on rounded shapes lying on the table squeezed them out from above
-    # their widest section or slipped. When the full extra depth is blocked, `extra_depth_step` less is tried, and
-    # so on down to the detected depth (docs/decisions.md, "Grasps executed up to 2 cm deeper").
-    # The sweeps' gripper boxes (the grasp model's: fingers 2.2 cm across, the palm 2 cm behind the grasp point)
-    # miss the real housing, whose face is 4.5 cm behind the fingertips and 6.5 x 9 cm across: a grasp 2 cm deeper
-    # can press it on the object. The extra depth also keeps the housing `housing_clearance` behind every observed
-    # point across its face.
+    # Each grasp is executed up to `extra_depth` deeper than detected (fingertips further along the approach, the
+    # grasp point kept), while the fingertips stay `table_band` above the table and the deeper approach and lift
+    # sweep through no observed point; else `extra_depth_step` less, down to the detected depth. The detector's
+    # shallow depth touches an object with the pads' last centimetre only (docs/decisions.md, "Grasps executed up
+    # to 2 cm deeper"). The housing, which the sweeps' gripper boxes leave out, stays `housing_clearance` behind
+    # every observed point across its face.
     extra_depth: float = 0.02
     extra_depth_step: float = 0.005
     housing_clearance: float = 0.005
@@ -78,8 +73,8 @@ class PickConfig:
     sweep_min_points: int = 3
     # The drop: the tool (fingertips) goes above the bin centre, pointing down, low enough that the held object's
     # lowest possible point (its observed points and their shadow down to the table at the grasp) is
-    # `drop_clearance` above the bin's rim, but never higher than `drop_height` above the table. In earlier trial
-    # runs a fixed 0.30 m let objects bounce over the rim.
+    # `drop_clearance` above the bin's rim, but never higher than `drop_height` above the table: dropped from
+    # higher, objects bounce over the rim.
     drop_height: float = 0.30
     drop_clearance: float = 0.03
     # Carrying a held object: a fraction of the joint velocity and acceleration limits below `timing`'s, so that
@@ -95,8 +90,8 @@ class PickConfig:
     close_time: float = 0.9  # s allowed for the jaws to close and squeeze
     # Letting go: the controller waits until the jaws read open (within 5 mm of `open_width`, or `open_time` at
     # most), then `release_dwell` more for the object to fall clear, then moves the tool straight up by
-    # `retreat_height` before going home. Going home at once dragged objects still leaning on a finger out of
-    # the bin.
+    # `retreat_height` before going home: going home at once drags an object still leaning on a finger out
+    # of the bin.
     open_time: float = 1.5
     release_dwell: float = 0.3
     retreat_height: float = 0.08
@@ -346,9 +341,8 @@ def select_and_plan(grasps_W: GraspSet, q_now: np.ndarray, scene: PlanningScene,
             fail(why)
             continue
         # Each valid pre-grasp configuration in turn (closest first) with its grasp and lift: the arm moves
-        # between them in straight joint-space segments, so its links are checked along those too (in earlier
-        # trial runs a far branch of the IK put the pre-grasp 8 cm above the grasp with the elbow beside the
-        # table, and the approach then laid the forearm on it: the jaws closed on nothing).
+        # between them in straight joint-space segments, so its links are checked along those too (a far IK
+        # branch can lay the forearm on the table on the way in).
         chain, why = None, "pre-grasp unreachable or in collision"
         for q_pre, flip in valid_configurations(X_pre, depth, q_now, scene.is_valid):
             ik_grasp = solve_grasp(X_WG @ flip, depth, q_pre, try_flipped=False)

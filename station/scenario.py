@@ -25,7 +25,7 @@ UR5E_HOME = [0.0, -1.9, 1.9, -1.571, -1.571, 0.0]
 OBJECT_SPLITS = ("seen", "similar", "novel", "ycb", "corpus", "corpus_val")  # ycb: evaluation only; corpus: training
 CLUTTER_MODES = ("cluttered", "arranged", "none")
 # What an "auto" clutter region and pouring box (`clutter.extent: []`, `clutter.box_size: 0`) are at least: the
-# sizes the procedural objects were always laid out in, so that their scenes stay as they were.
+# sizes that hold 7-9 procedural objects.
 AUTO_EXTENT = (0.40, 0.46)
 AUTO_BOX_SIZE = 0.22
 
@@ -224,12 +224,10 @@ class RobotConfig:
 
 
 def _default_plant_config() -> MultibodyPlantConfig:
-    # 2 ms steps. Contact: the gripper pads are compliant hydroelastic (rubber, E = 2 MPa) and the objects rigid
-    # hydroelastic, so a grasp touches along a patch with torsional friction, as real pads do; every other pair
-    # (objects on the table and on each other, the arm) falls back to point contact. With point contact at the
-    # pads too, a grasp off the centre of mass let the object pivot about the jaw axis and slip; hydroelastic
-    # everywhere is several times slower. The "similar" SAP approximation keeps a cube's and the pads' penetration
-    # under 1 mm where "sap"/"lagged" do not (docs/decisions.md, "Contact model").
+    # 2 ms steps. The pads are compliant hydroelastic (rubber, E = 2 MPa) on rigid hydroelastic objects, so a
+    # grasp touches along a patch with torsional friction, as real pads do; every other pair falls back to point
+    # contact (hydroelastic everywhere costs several times the time). Why "similar": docs/decisions.md,
+    # "Contact model".
     return MultibodyPlantConfig(time_step=0.002, discrete_contact_approximation="similar",
                                 contact_model="hydroelastic_with_fallback", penetration_allowance=0.001)
 
