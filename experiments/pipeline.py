@@ -19,7 +19,7 @@ from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import ConstantValueSource
 
 from flexlog.baselines.antipodal import AntipodalConfig, AntipodalDetector
-from flexlog.detector import SHIPPED_HEATMAP, SHIPPED_LOG, FlexLoG
+from flexlog.detector import SHIPPED_HEATMAP, SHIPPED_LOG, FlexLoG, FlexLoGConfig
 from flexlog.geometry import Intrinsics
 from flexlog.guidance import GuidanceRequest, Heatmap, Uniform
 from flexlog.system import GraspDetectorSystem
@@ -41,6 +41,9 @@ class PipelineConfig:
     log_checkpoint: str = ""  # "" = the shipped weights (flexlog/weights)
     heatmap_checkpoint: str = ""  # "" = the shipped weights
     guidance: str = "heatmap"  # uniform | heatmap (scene-level); target guidance comes through the port
+    # The detectors' settings; their workspace is set from the scenario (`station_workspace`).
+    flexlog: FlexLoGConfig = field(default_factory=FlexLoGConfig)
+    antipodal: AntipodalConfig = field(default_factory=AntipodalConfig)
     pick: PickConfig = field(default_factory=PickConfig)
     seed: int = 0
 
@@ -105,16 +108,16 @@ def torch_threads(guidance: str, workers: int = 1) -> int:
 
 
 def make_detector(config: PipelineConfig):
-    if config.detector == "antipodal":  # the same workspace as FlexLoG's: the bin and the robot lie outside it
-        return AntipodalDetector(AntipodalConfig(workspace=station_workspace(config.scenario)))
+    """The configured detector, its workspace that of the scenario (the bin and the robot lie outside it)."""
+    workspace = station_workspace(config.scenario)
+    if config.detector == "antipodal":
+        return AntipodalDetector(dataclasses.replace(config.antipodal, workspace=workspace))
     log = Path(config.log_checkpoint) if config.log_checkpoint else SHIPPED_LOG
     heatmap = Path(config.heatmap_checkpoint) if config.heatmap_checkpoint else SHIPPED_HEATMAP
     for path in (log, heatmap):
         if not path.is_file():
             raise FileNotFoundError(f"checkpoint not found: {path}")
-    detector = FlexLoG.from_checkpoint(log, heatmap)
-    detector.config.workspace = station_workspace(config.scenario)
-    return detector
+    return FlexLoG.from_checkpoint(log, heatmap, dataclasses.replace(config.flexlog, workspace=workspace))
 
 
 def default_guidance(config: PipelineConfig, detector) -> GuidanceRequest:
@@ -131,7 +134,7 @@ def build_pipeline(config: PipelineConfig, meshcat: Meshcat | None = None, scene
     Guidance: a constant `guidance` request, or `guidance_system`, a block with an output port "guidance" whose
     input ports, any of "label_image", "attempts", "ur5e.state" and "body_poses", are wired to the camera's label
     image, the controller's attempt reports, the arm state and the simulator's body poses (for a scripted user,
-    e.g. `experiments.clicker.ScriptedClicker`; the robot's own blocks never see them)."""
+    e.g. `experiments.trials.clicker.ScriptedClicker`; the robot's own blocks never see them)."""
     if scene is None:
         scene = scene_for(config.scenario)
     # The detector's workspace follows the region the objects were laid out in.

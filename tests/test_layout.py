@@ -19,8 +19,8 @@ def _modules() -> dict[str, Path]:
 
 
 def import_graph() -> dict[str, set[str]]:
-    """module -> the project modules it imports anywhere in its body. `from pkg import submodule` inside pkg
-    counts as an import of the submodule only: Python initialises a module's parent packages first anyway."""
+    """module -> the project modules it imports anywhere in its body. An import of one's own parent package (or
+    of a name from it) is left out: Python initialises a module's parent packages before the module itself."""
     mods = _modules()
     graph = defaultdict(set)
     for name, file in mods.items():
@@ -28,11 +28,10 @@ def import_graph() -> dict[str, set[str]]:
             targets = []
             if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
                 subs = [f"{node.module}.{a.name}" for a in node.names if f"{node.module}.{a.name}" in mods]
-                own_parent = name.startswith(node.module + ".") and len(subs) == len(node.names)
-                targets = subs + ([] if own_parent else [node.module])
+                targets = subs + [node.module]
             elif isinstance(node, ast.Import):
                 targets = [a.name for a in node.names]
-            graph[name] |= {t for t in targets if t in mods and t != name}
+            graph[name] |= {t for t in targets if t in mods and t != name and not name.startswith(t + ".")}
     return graph
 
 

@@ -143,7 +143,7 @@ def test_trials_stop_before_the_first_scene_on_a_bad_mesh(tmp_path, monkeypatch,
     def no_scene(*args, **kwargs):
         raise AssertionError("a scene was simulated")
 
-    monkeypatch.setattr(trials, "run_scene", no_scene)
+    monkeypatch.setattr(trials.runner, "run_scene", no_scene)
     out = tmp_path / "run"
     code = trials.main(["--out", str(out), "--mesh_dir", str(folder), "--settings", "cluttered", "--scenes", "1",
                         "--objects", "1", "2", "--detectors", "antipodal", "--no_replay", "--no_progress"])

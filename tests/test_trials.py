@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from experiments import trials
-from experiments.trial_report import summarize, wilson_interval, write_report
-from experiments.trials import TrialsConfigError, judge, load_config
+from experiments.trials import TrialsConfigError, judge, load_config, runner
+from experiments.trials import scene as scene_module
+from experiments.trials.report import summarize, wilson_interval, write_report
 
 TIMING_KEYS = {"detection_s", "planning_s", "wall_s", "sim_wall_s", "settle_s", "traceback"}
 
@@ -59,7 +60,7 @@ def test_resume_after_interrupt_gives_the_same_results(tmp_path, monkeypatch, se
     config = _tiny(objects=[1, 1])
     full = serial_run
     assert sum(r["type"] == "scene" for r in full) == 2 and all("error" not in r for r in full)
-    real = trials._append
+    real = runner._append
     count = {"n": 0}
 
     def crashing(path, record):
@@ -69,7 +70,7 @@ def test_resume_after_interrupt_gives_the_same_results(tmp_path, monkeypatch, se
             raise KeyboardInterrupt
 
     with monkeypatch.context() as m:
-        m.setattr(trials, "_append", crashing)
+        m.setattr(runner, "_append", crashing)
         with pytest.raises(KeyboardInterrupt):
             trials.run(config, tmp_path / "cut", show_progress=False)
     partial = trials.read_results(tmp_path / "cut" / "results.jsonl")
@@ -84,7 +85,7 @@ def test_resume_after_interrupt_gives_the_same_results(tmp_path, monkeypatch, se
 @pytest.mark.slow
 def test_resume_with_retry_errors_reruns_the_scenes_that_failed(tmp_path, monkeypatch, serial_run):
     config = _tiny(objects=[1, 1])
-    real = trials._simulate
+    real = scene_module._simulate
 
     def failing_click(config, job, *args):
         if job.setting == "click":
@@ -92,7 +93,7 @@ def test_resume_with_retry_errors_reruns_the_scenes_that_failed(tmp_path, monkey
         return real(config, job, *args)
 
     with monkeypatch.context() as m:
-        m.setattr(trials, "_simulate", failing_click)
+        m.setattr(scene_module, "_simulate", failing_click)
         trials.run(config, tmp_path, show_progress=False)
     scenes = {r["setting"]: r for r in trials.read_results(tmp_path / "results.jsonl") if r["type"] == "scene"}
     assert scenes["click"]["error"] == "FloatingPointError: state is not finite" and "error" not in scenes["cluttered"]
@@ -236,7 +237,7 @@ def test_scripted_user_clicks_only_objects_still_on_the_table():
     from pydrake.systems.analysis import Simulator
     from pydrake.systems.sensors import ImageLabel16I
 
-    from experiments.clicker import ScriptedClicker
+    from experiments.trials.clicker import ScriptedClicker
     from station.scenario import UR5E_HOME
     from station.station import X_WBIN
 
@@ -274,7 +275,7 @@ def _click_once(labels: np.ndarray, object_labels, seed: int = 0, **kwargs):
     from pydrake.systems.analysis import Simulator
     from pydrake.systems.sensors import ImageLabel16I
 
-    from experiments.clicker import ScriptedClicker
+    from experiments.trials.clicker import ScriptedClicker
     from station.scenario import UR5E_HOME
 
     H, W = labels.shape
@@ -307,7 +308,7 @@ def test_scripted_user_clicks_the_most_visible_object_when_none_is_clearly_visib
 
 
 def test_a_click_scene_ends_when_nothing_is_left_to_click():
-    from experiments.clicker import ClickState
+    from experiments.trials.clicker import ClickState
 
     states = {"00:a": "bin", "01:b": "table", "02:c": "table"}
     assert trials.nothing_to_click(ClickState(attempt=3, label=-1), 3, states) == \
@@ -369,9 +370,9 @@ def test_a_worker_whose_run_is_gone_writes_no_more_records(tmp_path):
     import os
 
     results = tmp_path / "results.jsonl"
-    trials._append_while_parent(results, {"type": "attempt", "n": 1}, os.getppid())
-    with pytest.raises(trials.OrphanedWorker, match="is gone"):
-        trials._append_while_parent(results, {"type": "attempt", "n": 2}, os.getppid() + 100000)
+    runner._append_while_parent(results, {"type": "attempt", "n": 1}, os.getppid())
+    with pytest.raises(runner.OrphanedWorker, match="is gone"):
+        runner._append_while_parent(results, {"type": "attempt", "n": 2}, os.getppid() + 100000)
     assert [json.loads(line)["n"] for line in results.read_text().splitlines()] == [1]
 
 
@@ -461,7 +462,7 @@ def test_cli_shortcuts_write_into_the_nested_config(tmp_path, monkeypatch):
         (out / "report.md").write_text("# Trials\n")
         return {"wall_s": 0.0}
 
-    monkeypatch.setattr(trials, "run", fake_run)
+    monkeypatch.setattr(runner, "run", fake_run)
     assert trials.main(["--out", str(tmp_path / "a"), "--split", "seen", "--planner", "RRT", "--objects", "2", "2",
                         "--config_text", "{pick: {grip_force: 80}}", "--no_progress"]) == 0
     config = seen["config"]
@@ -488,7 +489,7 @@ def test_the_report_shows_the_nested_config(tmp_path):
 
 
 def test_failure_reasons_group_by_kind():
-    from experiments.trial_report import reason_kind
+    from experiments.trials.report import reason_kind
 
     assert reason_kind("empty grasp: the jaws closed on nothing") == "empty grasp: the jaws closed on nothing"
     assert reason_kind("no feasible grasp: approach or lift sweeps the gripper through observed points x16, pad "

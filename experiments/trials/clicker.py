@@ -16,7 +16,9 @@ still sees only the click.
   @input_port{attempts} (abstract list[AttemptReport] of the controller),
   @input_port{ur5e.state} (12),
   @input_port{body_poses} (abstract list of RigidTransform by body index; only with `clickable`),
-  @output_port{guidance} (abstract Click)}
+  @output_port{guidance} (abstract Click),
+  @output_port{click} (abstract ClickState: the latest click, the object it was on and every click so far; for
+    the referee, which must know the target the user meant)}
 """
 
 import dataclasses
@@ -38,6 +40,10 @@ class ClickState:
     label: int = -1  # the clicked body's label (int(body.index())), -1 when nothing was visible
     pixel: tuple[int, int] = (0, 0)  # (u, v); (0, 0) with label -1
     history: tuple = ()  # ((attempt, label, u, v), ...) of every click so far
+
+    def click_for(self, attempt: int) -> tuple[int, int, int]:
+        """(label, u, v) of the click made for `attempt`; (-1, 0, 0) when none was."""
+        return next(((lab, u, v) for a, lab, u, v in reversed(self.history) if a == attempt), (-1, 0, 0))
 
 
 def graspable_pixel(mask: np.ndarray) -> tuple[int, int]:
@@ -70,6 +76,9 @@ class ScriptedClicker(LeafSystem):
         self._state = self.DeclareAbstractState(AbstractValue.Make(ClickState()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._Update)
         self.DeclareAbstractOutputPort("guidance", lambda: AbstractValue.Make(Click((0, 0))), self._CalcGuidance,
+                                       prerequisites_of_calc={self.all_state_ticket()})
+        self.DeclareAbstractOutputPort("click", lambda: AbstractValue.Make(ClickState()),
+                                       lambda context, output: output.set_value(self.state(context)),
                                        prerequisites_of_calc={self.all_state_ticket()})
 
     def set_object_labels(self, labels: list[int]) -> None:

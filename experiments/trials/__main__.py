@@ -1,0 +1,61 @@
+"""The trials' command line: `python -m experiments.trials` (and the console script `flexlog-trials`)."""
+
+import argparse
+import sys
+from pathlib import Path
+
+from experiments.trials import __doc__ as trials_doc
+from experiments.trials import runner
+from experiments.trials.config import DETECTORS, GUIDANCE, SETTINGS, TrialsConfigError, load_config
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m experiments.trials", description=trials_doc,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", required=True, type=Path, help="run folder")
+    parser.add_argument("--config_file", help="YAML file of a TrialsConfig")
+    parser.add_argument("--config_text", help="YAML overrides, e.g. '{max_failures_in_a_row: 2, station: {objects: "
+                        "{mesh_density: 400}, clutter: {extent: [0.5, 0.6]}}, pick: {grip_force: 60}}'")
+    parser.add_argument("--settings", nargs="+", choices=SETTINGS)
+    parser.add_argument("--scenes", type=int, help="scenes per setting")
+    parser.add_argument("--objects", type=int, nargs=2, metavar=("MIN", "MAX"), help="objects per scene")
+    parser.add_argument("--split", help="object split (station.objects.split): seen, similar, novel, ycb")
+    parser.add_argument("--mesh_dir", help="a folder of your own meshes instead of a split (station.objects.mesh_dir)")
+    parser.add_argument("--detectors", nargs="+", choices=DETECTORS, help="flexlog and/or antipodal")
+    parser.add_argument("--guidance", choices=GUIDANCE, help="FlexLoG's scene-level guidance (detector.guidance)")
+    parser.add_argument("--log_checkpoint", help="FlexLoG LoG weights (detector.log_checkpoint)")
+    parser.add_argument("--heatmap_checkpoint", help="FlexLoG heatmap weights (detector.heatmap_checkpoint)")
+    parser.add_argument("--planner", help="OMPL planner (pick.planner.planner)")
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--no_replay", action="store_true", help="skip Meshcat and the replays")
+    parser.add_argument("--workers", type=int, default=1, help="local processes, one Meshcat each")
+    parser.add_argument("--ray_address", help="run the scenes on this Ray cluster (optional extra: ray)")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the run in --out (alone: with the config stored there)")
+    parser.add_argument("--retry_errors", action="store_true",
+                        help="with --resume: also rerun the scenes whose simulation failed (their records are dropped)")
+    parser.add_argument("--overwrite", action="store_true", help="replace an earlier run in --out")
+    parser.add_argument("--no_progress", action="store_true")
+    args = parser.parse_args(argv)
+    overrides = dict(settings=args.settings, scenes=args.scenes, objects=list(args.objects) if args.objects else None,
+                     split=args.split, mesh_dir=args.mesh_dir, detectors=args.detectors, guidance=args.guidance,
+                     log_checkpoint=args.log_checkpoint, heatmap_checkpoint=args.heatmap_checkpoint,
+                     planner=args.planner, seed=args.seed, replay=False if args.no_replay else None)
+    config_file = args.config_file
+    if args.resume and config_file is None and args.config_text is None and all(
+            v is None for v in overrides.values()):
+        config_file = str(args.out / "config.yaml")  # `--resume` alone continues the run with its own config
+    try:
+        config = load_config(config_file, args.config_text, **overrides)
+        summary = runner.run(config, args.out, workers=args.workers, resume=args.resume, ray_address=args.ray_address,
+                      show_progress=not args.no_progress, overwrite=args.overwrite, retry_errors=args.retry_errors)
+    except TrialsConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print((args.out / "report.md").read_text())
+    print(f"run folder: {args.out}  ({summary['wall_s']:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,187 @@
+"""Runs the scenes of a trials config into a run folder: fresh, resumed (`--resume`, with `--retry_errors`), in
+local worker processes (`--workers`) or on a Ray cluster (`--ray_address`), and writes the report.
+
+    summary = run(load_config(...), "runs/trials", workers=2, resume=True)
+
+A crash or Ctrl-C loses nothing that was judged: each record is appended to results.jsonl as it happens, and a
+resumed run reruns only the unfinished scenes (from their beginning; everything is seeded, so the records are
+those of an uninterrupted run).
+"""
+
+import json
+import os
+import time
+from pathlib import Path
+
+from pydrake.common.yaml import yaml_dump_typed
+
+from experiments.trials.config import TrialsConfig, TrialsConfigError, config_from_text, scene_jobs
+from experiments.trials.records import append, read_results
+from experiments.trials.scene import run_scene
+
+
+def _prepare_out(out: Path, config: TrialsConfig, resume: bool, overwrite: bool = False,
+                 retry_errors: bool = False) -> list[dict]:
+    """Creates the run folder; returns the records of finished scenes to keep (resume) or [] (fresh). overwrite:
+    forget an earlier run in `out` (its results, config, report and scene folders). retry_errors: also drop the
+    scenes whose simulation failed, so that they are run again."""
+    out.mkdir(parents=True, exist_ok=True)
+    if overwrite and not resume:
+        import shutil
+
+        for name in ("results.jsonl", "config.yaml", "report.md", "summary.json"):
+            (out / name).unlink(missing_ok=True)
+        shutil.rmtree(out / "scenes", ignore_errors=True)
+    text = yaml_dump_typed(config)
+    file = out / "config.yaml"
+    results = out / "results.jsonl"
+    if file.exists() or results.exists():
+        if not resume:
+            raise TrialsConfigError(f"{out} already holds a run; pass --resume to continue it or use another --out")
+        if file.exists() and file.read_text() != text:
+            raise TrialsConfigError(f"{file} was written by a different trials config; use the same config to "
+                                    "resume, or another --out")
+    tmp = file.with_name(".config.yaml.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, file)
+    records = read_results(results)
+    done = {r["key"] for r in records if r.get("type") == "scene" and not (retry_errors and "error" in r)}
+    kept = [r for r in records if r.get("key") in done]
+    tmp = results.with_name(".results.jsonl.tmp")  # drop the attempts of scenes to rerun
+    tmp.write_text("".join(json.dumps(r) + "\n" for r in kept))
+    os.replace(tmp, results)
+    return kept
+
+
+def _append(path: Path, record: dict) -> None:
+    append(path, record)
+
+
+class OrphanedWorker(BaseException):
+    """A worker process whose run was killed (a BaseException: no scene's error handler records it)."""
+
+
+def _append_while_parent(path: Path, record: dict, parent: int) -> None:
+    """`_append`, unless the run that started this worker is gone: a worker process outlives a parent killed by a
+    signal and would go on appending its scene to a results file that a later run (`--resume`) now owns."""
+    if os.getppid() != parent:
+        raise OrphanedWorker(f"the trial run (pid {parent}) is gone; record not written")
+    _append(path, record)
+
+
+def _worker(args) -> list[dict]:
+    config_text, job, out, replay, workers, parent = args
+    config = config_from_text(config_text)
+    results = Path(out) / "results.jsonl"
+    import torch
+
+    from experiments.pipeline import torch_threads
+
+    torch.set_num_threads(torch_threads(config.detector.guidance, workers))
+    try:
+        return run_scene(config, job, Path(out), emit=lambda r: _append_while_parent(results, r, parent),
+                         use_meshcat=replay)
+    except OrphanedWorker:
+        os._exit(1)  # nobody is left to return records to
+
+
+def run(config: TrialsConfig, out: str | os.PathLike, workers: int = 1, resume: bool = False,
+        ray_address: str | None = None, show_progress: bool = True, overwrite: bool = False,
+        retry_errors: bool = False) -> dict:
+    """Runs every unfinished scene of `config` into `out` and writes the report; returns the summary.
+    retry_errors (with resume): run the scenes whose simulation failed again too."""
+    from tqdm import tqdm
+
+    from experiments.trials.report import write_report
+
+    out = Path(out)
+    if retry_errors and not resume:
+        raise TrialsConfigError("retry_errors reruns the failed scenes of an earlier run: pass --resume with it")
+    # Every object the run can draw is loaded first: a bad mesh stops the run here, not scene after scene.
+    from station.scenario import ScenarioError
+    from station.scene import preload_objects
+
+    try:
+        loaded = preload_objects(config.station.objects)
+    except ScenarioError as e:
+        raise TrialsConfigError(f"station.objects: {e}") from e
+    kept = _prepare_out(out, config, resume, overwrite, retry_errors)
+    (out / "objects.json").write_text(json.dumps(loaded, indent=1))
+    done = {r["key"] for r in kept if r.get("type") == "scene"}
+    todo = [j for j in scene_jobs(config) if j.key not in done]
+    results = out / "results.jsonl"
+    n_attempts = sum(r.get("type") == "attempt" for r in kept)
+    n_success = sum(r.get("outcome") == "success" for r in kept)
+    bar = tqdm(total=len(todo) + len(done), initial=len(done), unit="scene", disable=not show_progress)
+    start = time.perf_counter()
+
+    def tally(record):
+        nonlocal n_attempts, n_success
+        if record.get("type") == "attempt":
+            n_attempts += 1
+            n_success += record["outcome"] == "success"
+            bar.set_postfix(attempts=n_attempts, success=f"{100 * n_success / n_attempts:.0f}%")
+        elif record.get("type") == "scene":
+            bar.update(1)
+
+    try:
+        if ray_address:
+            _run_ray(config, todo, out, ray_address, results, tally)
+        elif workers <= 1:
+            import torch
+
+            from experiments.pipeline import torch_threads
+
+            torch.set_num_threads(torch_threads(config.detector.guidance))
+            for job in todo:
+                run_scene(config, job, out, emit=lambda r: (_append(results, r), tally(r)))
+        else:
+            import multiprocessing
+
+            text = yaml_dump_typed(config)
+            ctx = multiprocessing.get_context("spawn")
+            jobs = [(text, j, str(out), config.replay, workers, os.getpid()) for j in todo]
+            with ctx.Pool(workers) as pool:
+                for records in pool.imap_unordered(_worker, jobs):
+                    for r in records:
+                        tally(r)
+    finally:
+        bar.close()
+    wall = time.perf_counter() - start
+    summary = write_report(out, config, read_results(results), wall_s=wall)
+    return summary
+
+
+def _run_ray(config, jobs, out: Path, address: str, results: Path, tally) -> None:
+    try:
+        import ray
+    except ImportError as e:
+        raise TrialsConfigError("--ray_address needs Ray: pip install 'ray[default]' (an optional extra)") from e
+    ray.init(address=address)
+    text = yaml_dump_typed(config)
+
+    @ray.remote(num_cpus=1)
+    def remote_scene(job):
+        import tempfile
+
+        import torch
+
+        from experiments.pipeline import torch_threads
+
+        cfg = config_from_text(text)
+        torch.set_num_threads(torch_threads(cfg.detector.guidance, workers=os.cpu_count() or 1))  # one core per task
+        with tempfile.TemporaryDirectory() as tmp:  # the node writes locally; records and files come back
+            records = run_scene(cfg, job, Path(tmp), use_meshcat=cfg.replay)
+            files = {str(p.relative_to(tmp)): p.read_bytes() for p in Path(tmp).rglob("*") if p.is_file()}
+            return records, files
+
+    pending = [remote_scene.remote(j) for j in jobs]
+    while pending:
+        ready, pending = ray.wait(pending, num_returns=1)
+        for records, files in ray.get(ready):
+            for name, data in files.items():
+                (out / name).parent.mkdir(parents=True, exist_ok=True)
+                (out / name).write_bytes(data)
+            for r in records:
+                _append(results, r)
+                tally(r)
