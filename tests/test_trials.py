@@ -107,6 +107,20 @@ def test_resume_with_retry_errors_reruns_the_scenes_that_failed(tmp_path, monkey
 
 
 @pytest.mark.slow
+def test_the_records_are_those_of_the_code_before_the_package(serial_run):
+    """The same config and seeds give the records that the single-module trials program (format 1) wrote,
+    tests/data/trials_records_format1.jsonl, field for field but the timings and the fields format 2 added."""
+    from pathlib import Path
+
+    before = trials.read_results(Path(__file__).parent / "data" / "trials_records_format1.jsonl")
+    added = {"format", "detection_reason"}
+    after = [{k: v for k, v in r.items() if k not in added} for r in serial_run]
+    assert len(before) == len(after) == 4  # an attempt and the scene, in each of the two scenes
+    assert _strip(after) == _strip(before)
+    assert all(trials.records.from_json(r) for r in before + serial_run)  # both formats read as typed records
+
+
+@pytest.mark.slow
 def test_workers_give_the_serial_results(tmp_path, serial_run):
     trials.run(_tiny(objects=[1, 1]), tmp_path, workers=2, show_progress=False)
     assert _strip(trials.read_results(tmp_path / "results.jsonl")) == _strip(serial_run)
