@@ -100,9 +100,8 @@ def torch_threads(guidance: str, workers: int = 1) -> int:
     """Torch's intra-op threads for detection with `guidance` when `workers` processes share this machine's cores.
 
     FlexLoG's compiled kernels (numba) use every core; a second pool of torch threads beside them slows a
-    48-region detection. Measured on 2 cores, 8 scenes, 4 passes: heatmap detection 101-118 ms (median) with 1
-    torch thread, 116-118 with 2 and OMP_WAIT_POLICY=PASSIVE, 127-161 with 2. The full uniform grid's large
-    batches gain from the second thread (0.93 s against 1.17-1.20 s)."""
+    48-region detection, while the full uniform grid's large batches gain from more threads
+    (docs/benchmarks.md, "Detection speed")."""
     cores = max(1, (os.cpu_count() or 1) // max(1, workers))
     return cores if guidance == "uniform" else 1
 

@@ -21,9 +21,8 @@ the points are sorted into a dense grid of 1 cm cells and each grasp tests, in G
 axis-aligned box around its gripper. The plain numpy path bins the points into small cells, a KD-tree over the cell
 centroids returns the cells near each grasp (a ball around the gripper's extent), cells that cannot touch the boxes
 are dropped in G, and only the points of the remaining cells are transformed into G and tested, in chunks of at most
-`chunk` point-grasp pairs. Both count the same points (tests/test_compiled.py); the compiled one is 5-8x faster
-(500 random grasps against 60k points: 17 ms against 83-136 ms). `PointChecker` indexes the points once for many
-grasp sets.
+`chunk` point-grasp pairs. Both count the same points (tests/test_compiled.py); the compiled one is several times
+faster (docs/benchmarks.md). `PointChecker` indexes the points once for many grasp sets.
 """
 
 from dataclasses import dataclass

@@ -20,8 +20,7 @@ s = output_stride; `to_output` maps image pixels there and `to_image` resamples 
 (bilinear, an exact affine map of pixel centres). `predict_heatmap` returns sigmoid probabilities in [0, 1] at the
 full image size.
 
-Cost: `predict_heatmap` at 848 x 480 on 2 cores, 6.5 ms with the default config (3 levels, 85k parameters),
-8 ms with levels=4 (input preparation 2.5 ms of it).
+The default config (3 levels, 85k parameters) keeps `predict_heatmap` at 848 x 480 within a few ms on a CPU.
 
 Training target (`gaussian_heatmap`): one Gaussian per grasp centre (the spec: std 3.5 px, radius ~10 px at
 640 x 360; scale both to the target's resolution), merged with max, blurred again, normalised so that an isolated

@@ -3,8 +3,7 @@
 Tensors in, tensors out, on the input's own device; nothing here names a device. Every operation is a plain
 vectorised torch computation; on CPU tensors `farthest_point_sample` runs the same algorithm as a compiled kernel
 (`flexlog.compiled`), or as a numpy kernel where numba is off, because FPS is 511 dependent small steps and
-torch's calls cost most there (measured on 2 cores, 48 regions x 768 candidates to 512 points: compiled 6 ms,
-numpy 22 ms, the torch loop 141 ms).
+torch's per-call overhead dominates there.
 
 Determinism: no operation draws random numbers. Where a "random" subset is wanted (`ball_query(overflow="random")`,
 `thin_mask`) it comes from a fixed integer hash of the point index (murmur3's 32-bit finaliser), so the same
@@ -64,8 +63,7 @@ def thin_mask(n: int, keep: int) -> np.ndarray:
 
 def thin(points: np.ndarray, keep: int) -> np.ndarray:
     """points[thin_mask(len(points), keep)] for points (n, 3) float32, in their order: one compiled pass where the
-    kernels are on (a depth image's 359k points to 131k: 1.5 against 3.3 ms for the mask and the boolean index,
-    medians of 200 with both cores busy), else the mask."""
+    kernels are on (no separate mask and boolean index), else the mask."""
     n = len(points)
     if keep >= n:
         return points
@@ -145,8 +143,7 @@ def _cycle(picks: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
 
 def _fps_numpy(P: np.ndarray, m: int, steps: int, start: np.ndarray, counts: np.ndarray) -> np.ndarray:
     """The CPU kernel. Squared distances to the last pick q as one stacked matrix-vector product per step:
-    [x, y, z, 1, |p|^2] . [-2 q, |q|^2, 1] = |p - q|^2 (3 numpy calls per step instead of 8: 12 ms instead of
-    26 ms for 48 x 512 points), in coordinates relative to each row's start point (|p| <= the region's
+    [x, y, z, 1, |p|^2] . [-2 q, |q|^2, 1] = |p - q|^2 (3 numpy calls per step instead of 8), in coordinates relative to each row's start point (|p| <= the region's
     diameter), so the cancellation error stays near 1e-9 m^2."""
     B, N, _ = P.shape
     ar = np.arange(B)
@@ -214,12 +211,9 @@ def ball_query(points: torch.Tensor, centres: torch.Tensor, radius: float, n_max
     to the centres' mean, in float32, with an exact float64 decision for the points within 1e-5 m^2 of the sphere.
     When the points are ordered by y/z (a depth image's cloud in row-major order, as `depth_to_points` returns
     it; checked in O(N)), each ball only examines the index range of the image rows it can reach; otherwise every
-    point is examined, O(K N). Measured on 2 cores, K = 48 centres on an 848 x 480 cloud (395k points): 15 ms at
-    r = 0.05 m, 45 ms at 0.12 m (the cost follows the number of pairs found); on the same cloud thinned to 131k
-    points 6 ms and 15 ms. A scipy cKDTree needs 33 ms just to be built on the 395k points (and answers in Python
-    lists), so it was not used. On CPU float32 points the compiled kernel (`flexlog.compiled`) gives the same
-    result in one pass per centre over its row range (48 balls on the thinned 131k cloud: about 5 ms instead of
-    9-11).
+    point is examined, O(K N); the cost follows the number of pairs found. Not a KD-tree: building one on a depth
+    image's cloud costs more than the whole query, and it answers in Python lists. On CPU float32 points the
+    compiled kernel (`flexlog.compiled`) gives the same result in one pass per centre over its row range.
     """
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"ball_query: points must be (N, 3), got {tuple(points.shape)}")
@@ -416,8 +410,7 @@ def knn(query: torch.Tensor, ref: torch.Tensor, k: int) -> torch.Tensor:
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     """Indices (ascending) of one point per occupied voxel of edge `voxel`: the lowest-index point in each.
 
-    points: (N, 3) array. A sort of packed (voxel key, index) int64 words; about 10 ms for 400k points on 2
-    cores.
+    points: (N, 3) array. A sort of packed (voxel key, index) int64 words.
     """
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] != 3:

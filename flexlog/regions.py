@@ -18,8 +18,7 @@ Region construction (`make_regions`)
 1. Optional cloud reduction (`RegionConfig`): a voxel grid (`voxel`, metres; the lowest-index point of each
    voxel) and then a deterministic pseudo-random thinning to about `cloud_points` points (a hash of the point
    index, `pointops.thin`; the order of the points is kept). A depth image's cloud is several times denser
-   than 512 points per region need, and the ball query's cost follows the number of points it finds (48 centres,
-   r = 0.06 m, 848 x 480 cloud: 15 ms on its 395k points, 6 ms on 131k).
+   than 512 points per region need, and the ball query's cost follows the number of points it finds.
 2. Ball query of radius `radius` around each centre (`pointops.ball_query`); `counts` is the number of points of
    the reduced cloud inside the ball. A ball holding more than `max_candidates` points keeps a deterministic
    pseudo-random subset of that many (`ball_query(overflow="random")`), spread over the whole ball.
@@ -43,13 +42,9 @@ class RegionConfig:
     """How regions are cut. radius: ball query radius (m; the paper's training data uses 0.06-0.12, matched to the
     gripper's opening; 0.06 suits the 2F-85's 85 mm stroke); n_points: points per region; min_points: regions
     with counts <= this are dropped (keep=False; counts are taken in the reduced cloud); voxel: optional voxel-grid
-    edge (m) applied to the cloud first (None: off; about 10 ms for 400k points); cloud_points: thin the cloud to
+    edge (m) applied to the cloud first (None: off); cloud_points: thin the cloud to
     about this many points before the ball query (None: never); max_candidates: at most this many ball points per
-    region enter FPS.
-
-    Measured with the defaults on 2 cores, 48 centres on an 848 x 480 depth cloud (395k points): make_regions
-    28-30 ms (thinning 3, ball query 7-8, FPS of 768 candidates to 512 points 15, local frames and gathers 3);
-    max_candidates=512: 25 ms (FPS 12); radius 0.12: 37 ms. 2840 centres (the 12 px uniform grid): 1.6 s."""
+    region enter FPS. Their cost: docs/benchmarks.md, "Detection speed"."""
 
     radius: float = 0.06
     n_points: int = 512

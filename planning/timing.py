@@ -11,11 +11,10 @@ The limits are checked on the Drake trajectory itself, exactly: a cubic Hermite 
 (extremes at the segment ends) and a quadratic velocity (extremes at the ends or where the acceleration crosses
 zero), so every extreme is evaluated, not a sample of them.
 
-toppra enforces its constraints at grid points only and overshoots between them. Measured on random 10-waypoint
-paths and on planner paths (0.05 rad waypoints around a corner): with toppra's default grid the acceleration
-overshoot reached 47 % on a planner path; `retime` adds the waypoints to the grid (the spline's third derivative
-jumps there) and uses a 10x finer `gridpt_max_err_threshold` (1e-4), which brings the worst overshoot down to
-about 1 % for 2-3x the time. When the result still exceeds a limit by more than `check_tolerance`, `retime`
+toppra enforces its constraints at grid points only and overshoots between them (by tens of per cent on planner
+paths with its default grid, docs/decisions.md); `retime` adds the waypoints to the grid (the spline's third
+derivative jumps there) and uses a 10x finer `gridpt_max_err_threshold` (1e-4), which brings the worst overshoot
+down to about 1 %. When the result still exceeds a limit by more than `check_tolerance`, `retime`
 retries once with the limits scaled down by the measured ratio: velocity limits by k and acceleration limits by
 k^2, k = max(velocity ratio, sqrt(acceleration ratio)) (1 + check_tolerance / 2). It does so by slowing the
 trajectory down uniformly by k (knot times x k, velocities / k), which is what toppra's discretized problem
