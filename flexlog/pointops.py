@@ -143,8 +143,9 @@ def _cycle(picks: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
 
 def _fps_numpy(P: np.ndarray, m: int, steps: int, start: np.ndarray, counts: np.ndarray) -> np.ndarray:
     """The CPU kernel. Squared distances to the last pick q as one stacked matrix-vector product per step:
-    [x, y, z, 1, |p|^2] . [-2 q, |q|^2, 1] = |p - q|^2 (3 numpy calls per step instead of 8), in coordinates relative to each row's start point (|p| <= the region's
-    diameter), so the cancellation error stays near 1e-9 m^2."""
+    [x, y, z, 1, |p|^2] . [-2 q, |q|^2, 1] = |p - q|^2 (3 numpy calls per step instead of 8), in coordinates
+    relative to each row's start point (|p| <= the region's diameter), so the cancellation error stays near
+    1e-9 m^2."""
     B, N, _ = P.shape
     ar = np.arange(B)
     X = (P - P[ar, start][:, None, :]).astype(np.float32)
