@@ -161,7 +161,8 @@ class AnchorShifter:
         """What a resumed training needs: the number of updates and the pending (gamma, beta) labels (M, 2)."""
         pending = (np.column_stack([np.concatenate(self._gamma), np.concatenate(self._beta)]) if self._pending
                    else np.zeros((0, 2)))
-        return {"updates": self.updates, "pending": pending}
+        # A tensor, not an array: the training state loads with torch.load(weights_only=True).
+        return {"updates": self.updates, "pending": torch.from_numpy(np.ascontiguousarray(pending))}
 
     def load_state(self, state: dict) -> None:
         """Restores `state()` (the anchors themselves live in the model's buffers)."""

@@ -311,7 +311,9 @@ def _load_state(path: Path) -> dict | None:
     if not path.exists():
         return None
     try:
-        return torch.load(path, map_location="cpu", weights_only=False)  # our own file: optimiser state, RNG
+        # weights_only: tensors, numbers, strings and containers only; a file that holds anything else (a planted
+        # pickle) is refused before any of it runs.
+        return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
         raise ValueError(f"{path}: unreadable training state ({type(e).__name__}: {e}); delete it to start "
                          "over") from e

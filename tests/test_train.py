@@ -140,6 +140,25 @@ def test_resume_after_interrupt_matches_uninterrupted(data, tmp_path, monkeypatc
     assert ea["anchors_deg"] == eb["anchors_deg"]
 
 
+def test_a_planted_training_state_is_refused_without_running_it(data, tmp_path):
+    """The state a resumed training reads is loaded with weights_only=True: a pickle that would run code when
+    unpickled is refused, and its code never runs."""
+    import pickle
+
+    marker = tmp_path / "ran"
+
+    class Planted:
+        def __reduce__(self):
+            return (open, (str(marker), "w"))
+
+    out = tmp_path / "run"
+    out.mkdir()
+    torch.save({"model": Planted()}, out / "log_state.pt", pickle_protocol=pickle.DEFAULT_PROTOCOL)
+    with pytest.raises(ValueError, match="unreadable training state"):
+        train.run(train.load_config(text=TINY), data, out, what="log", show_progress=False)
+    assert not marker.exists()
+
+
 def test_bad_inputs(tmp_path, data):
     with pytest.raises(ValueError, match="val_every"):
         train.load_config(text="{val_every: 1}")
