@@ -513,3 +513,16 @@ def test_failure_reasons_group_by_kind():
                        "depth whose approach is clear x3") == \
         "no feasible grasp (most often: the held object would turn in the grasp at a depth whose approach is clear)"
     assert reason_kind("no grasp found") == "no grasp found"
+
+
+def test_summary_json_is_strict_json_without_attempts(tmp_path):
+    """Rates without attempts are NaN in Python and null in summary.json, which strict parsers read."""
+    summary = write_report(tmp_path, load_config(settings=["cluttered"], detectors=["antipodal"]), [])
+    assert np.isnan(summary["results"]["antipodal"]["total"]["success_rate"])
+
+    def refuse(constant):
+        raise ValueError(f"non-standard JSON constant {constant}")
+
+    saved = json.loads((tmp_path / "summary.json").read_text(), parse_constant=refuse)
+    assert saved["results"]["antipodal"]["total"]["success_rate"] is None
+    assert saved["results"]["antipodal"]["total"]["success_ci95"] == [None, None]

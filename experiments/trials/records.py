@@ -50,7 +50,7 @@ class AttemptRecord:
         data = {"type": self.TYPE, "format": FORMAT, **dataclasses.asdict(self)}
         if data["click"] is None:
             del data["click"]
-        return _strict(data)
+        return strict_json(data)
 
 
 @dataclass
@@ -89,7 +89,7 @@ class SceneRecord:
         for name in ("error", "traceback"):
             if not data[name]:
                 del data[name]
-        return _strict(data)
+        return strict_json(data)
 
 
 RECORD_TYPES = {AttemptRecord.TYPE: AttemptRecord, SceneRecord.TYPE: SceneRecord}
@@ -110,14 +110,14 @@ def from_json(data: dict) -> AttemptRecord | SceneRecord:
     return kind(**{k: v for k, v in data.items() if k in names})
 
 
-def _strict(value):
-    """Strict JSON: NaN and infinities become null."""
+def strict_json(value):
+    """The value with NaN and infinities as None (null): strict JSON, which every parser reads."""
     if isinstance(value, float) and not math.isfinite(value):
         return None
     if isinstance(value, dict):
-        return {k: _strict(v) for k, v in value.items()}
+        return {k: strict_json(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
-        return [_strict(v) for v in value]
+        return [strict_json(v) for v in value]
     return value
 
 

@@ -9,6 +9,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from experiments.trials.records import strict_json
+
 SETTING_TITLES = {"cluttered": "Cluttered", "arranged": "Random Arranged", "click": "Click-and-Grasp"}
 
 
@@ -117,7 +119,7 @@ def write_report(out: Path, config, records: list[dict], wall_s: float = float("
     scenes = sorted((r for r in records if r.get("type") == "scene"), key=lambda r: r["key"])
     summary = {"wall_s": wall_s, "config": yaml_dump_typed(config), "results": table,
                "scene_errors": [{"key": r["key"], "error": r["error"]} for r in scenes if "error" in r]}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (out / "summary.json").write_text(json.dumps(strict_json(summary), indent=2, allow_nan=False) + "\n")
     plots = _plots(out, table, settings, detectors)
     chosen = config.station.objects
     objects = chosen.mesh_dir or f"`{chosen.split}` objects"
