@@ -105,3 +105,17 @@ def _dataclass_of(hint):
         return hint
     members = [a for a in typing.get_args(hint) if dataclasses.is_dataclass(a)]
     return members[0] if len(members) == 1 else None
+
+
+def check_workers(workers, force: bool = False, what: str = "--workers") -> int:
+    """`workers` as an int in [1, this machine's CPU count] (above it only with `force`), or ValueError naming
+    `what`: more processes than cores only slow every one of them, and each holds its own simulator and model."""
+    import os
+
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"{what} must be an integer >= 1, got {workers!r}")
+    cores = os.cpu_count() or 1
+    if workers > cores and not force:
+        raise ValueError(f"{what} {workers} exceeds this machine's {cores} CPU cores; pass --force_workers to start "
+                         "that many processes anyway")
+    return workers

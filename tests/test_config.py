@@ -77,3 +77,21 @@ def test_no_code_runs_from_a_file(tmp_path):
 def test_unknown_keys_follow_nested_dataclasses():
     assert unknown_keys({"count": 1, "inner": {"rate": 1, "nme": 2}}, Outer) == ["`inner.nme` (known: rate, names)"]
     assert unknown_keys({"count": 1}, Outer) == []
+
+
+def test_workers_are_bounded_by_the_cores(monkeypatch, tmp_path):
+    import os
+
+    from flexlog.config import check_workers
+
+    monkeypatch.setattr(os, "cpu_count", lambda: 4)
+    assert check_workers(4) == 4 and check_workers(9, force=True) == 9
+    for bad, message in ((1000, "exceeds this machine's 4 CPU cores; pass --force_workers"), (0, ">= 1"),
+                         (2.5, "integer"), (True, "integer")):
+        with pytest.raises(ValueError, match=message):
+            check_workers(bad)
+    from experiments.trials.__main__ import main
+
+    out = tmp_path / "run"
+    assert main(["--out", str(out), "--workers", "1000", "--no_progress"]) == 2
+    assert not out.exists()  # refused before anything was written

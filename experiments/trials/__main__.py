@@ -7,6 +7,7 @@ from pathlib import Path
 from experiments.trials import __doc__ as trials_doc
 from experiments.trials import runner
 from experiments.trials.config import DETECTORS, GUIDANCE, SETTINGS, TrialsConfigError, load_config
+from flexlog.config import check_workers
 
 
 def main(argv=None) -> int:
@@ -28,7 +29,9 @@ def main(argv=None) -> int:
     parser.add_argument("--planner", help="OMPL planner (pick.planner.planner)")
     parser.add_argument("--seed", type=int)
     parser.add_argument("--no_replay", action="store_true", help="skip Meshcat and the replays")
-    parser.add_argument("--workers", type=int, default=1, help="local processes, one Meshcat each")
+    parser.add_argument("--workers", type=int, default=1, help="local processes, one Meshcat each (at most the CPU "
+                        "count)")
+    parser.add_argument("--force_workers", action="store_true", help="allow more --workers than CPU cores")
     parser.add_argument("--ray_address", help="run the scenes on this Ray cluster (optional extra: ray)")
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --out (alone: with the config stored there)")
@@ -46,6 +49,10 @@ def main(argv=None) -> int:
             v is None for v in overrides.values()):
         config_file = str(args.out / "config.yaml")  # `--resume` alone continues the run with its own config
     try:
+        try:
+            check_workers(args.workers, args.force_workers)
+        except ValueError as e:
+            raise TrialsConfigError(str(e)) from e
         config = load_config(config_file, args.config_text, **overrides)
         summary = runner.run(config, args.out, workers=args.workers, resume=args.resume, ray_address=args.ray_address,
                       show_progress=not args.no_progress, overwrite=args.overwrite, retry_errors=args.retry_errors)

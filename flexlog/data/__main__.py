@@ -4,6 +4,7 @@ Resumable: rerun the same command to finish the missing shards (see flexlog.data
 
 import argparse
 
+from flexlog.config import check_workers
 from flexlog.data.generate import RayNotInstalled, load_config, run
 
 
@@ -20,7 +21,9 @@ def main(argv=None) -> None:
     parser.add_argument("--objects", type=int, help="objects per scene")
     parser.add_argument("--regions_per_view", type=int)
     parser.add_argument("--workers", type=int, default=1,
-                        help="local processes (spawn): one object each to annotate, then one shard each")
+                        help="local processes (spawn): one object each to annotate, then one shard each (at most "
+                        "the CPU count)")
+    parser.add_argument("--force_workers", action="store_true", help="allow more --workers than CPU cores")
     parser.add_argument("--ray_address", help="run on this Ray cluster instead (optional extra: ray)")
     parser.add_argument("--no_progress", action="store_true")
     args = parser.parse_args(argv)
@@ -30,8 +33,10 @@ def main(argv=None) -> None:
                              regions_per_view=args.regions_per_view)
     except ValueError as e:
         raise SystemExit(f"error: {e}") from e
-    if args.workers < 1:
-        raise SystemExit(f"error: --workers must be >= 1, got {args.workers}")
+    try:
+        check_workers(args.workers, args.force_workers)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from e
     try:
         run(config, args.out, workers=args.workers, show_progress=not args.no_progress, ray_address=args.ray_address)
     except RayNotInstalled as e:
