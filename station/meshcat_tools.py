@@ -6,6 +6,14 @@ import numpy as np
 from pydrake.geometry import Meshcat, MeshcatParams, MeshcatVisualizer
 
 
+def meshcat_allowed() -> bool:
+    """Whether Drake may open Meshcat here: DRAKE_ALLOW_NETWORK unset, or listing `meshcat` (Drake's own rule)."""
+    import os
+
+    allowed = os.environ.get("DRAKE_ALLOW_NETWORK")
+    return allowed is None or "meshcat" in allowed.split(":")
+
+
 def start_meshcat(port: int | None = None) -> Meshcat:
     """Starts Drake's Meshcat server on localhost (port 7000 or the next free one) and prints its URL."""
     params = MeshcatParams()

@@ -526,3 +526,24 @@ def test_summary_json_is_strict_json_without_attempts(tmp_path):
     saved = json.loads((tmp_path / "summary.json").read_text(), parse_constant=refuse)
     assert saved["results"]["antipodal"]["total"]["success_rate"] is None
     assert saved["results"]["antipodal"]["total"]["success_ci95"] == [None, None]
+
+
+def test_a_run_whose_scenes_failed_exits_non_zero_and_says_so(tmp_path, monkeypatch, capsys):
+    def failing(*args, **kwargs):
+        raise FloatingPointError("state is not finite")
+
+    monkeypatch.setattr(scene_module, "_simulate", failing)
+    argv = ["--out", str(tmp_path / "run"), "--settings", "cluttered", "--scenes", "1", "--objects", "1", "1",
+            "--detectors", "antipodal", "--no_replay", "--no_progress"]
+    assert trials.main(argv) == 1
+    err = capsys.readouterr().err
+    assert "1 scene(s) failed to simulate, first antipodal-cluttered-00: FloatingPointError" in err
+    assert "--retry_errors" in err
+
+
+def test_replays_without_meshcat_are_refused_before_anything_is_written(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("DRAKE_ALLOW_NETWORK", "none")
+    out = tmp_path / "run"
+    assert trials.main(["--out", str(out), "--settings", "cluttered", "--scenes", "1", "--detectors", "antipodal",
+                        "--no_progress"]) == 2
+    assert "pass --no_replay" in capsys.readouterr().err and not out.exists()

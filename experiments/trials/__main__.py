@@ -61,6 +61,11 @@ def main(argv=None) -> int:
         return 2
     print((args.out / "report.md").read_text())
     print(f"run folder: {args.out}  ({summary['wall_s']:.0f} s)")
+    errors = summary.get("scene_errors", [])
+    if errors:  # the run finished, but not every scene: say so, and exit non-zero
+        print(f"error: {len(errors)} scene(s) failed to simulate, first {errors[0]['key']}: {errors[0]['error']} "
+              "(their records hold the tracebacks; --resume --retry_errors reruns them)", file=sys.stderr)
+        return 1
     return 0
 
 

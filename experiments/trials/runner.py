@@ -97,6 +97,12 @@ def run(config: TrialsConfig, out: str | os.PathLike, workers: int = 1, resume: 
     out = Path(out)
     if retry_errors and not resume:
         raise TrialsConfigError("retry_errors reruns the failed scenes of an earlier run: pass --resume with it")
+    from station.meshcat_tools import meshcat_allowed
+
+    if config.replay and not ray_address and not meshcat_allowed():
+        setting = os.environ.get("DRAKE_ALLOW_NETWORK")
+        raise TrialsConfigError(f"the replays need Meshcat, which DRAKE_ALLOW_NETWORK={setting} disables here: pass "
+                                "--no_replay (or allow meshcat)")
     # Every object the run can draw is loaded first: a bad mesh stops the run here, not scene after scene.
     from station.scenario import ScenarioError
     from station.scene import preload_objects
