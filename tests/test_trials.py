@@ -547,3 +547,34 @@ def test_replays_without_meshcat_are_refused_before_anything_is_written(tmp_path
     assert trials.main(["--out", str(out), "--settings", "cluttered", "--scenes", "1", "--detectors", "antipodal",
                         "--no_progress"]) == 2
     assert "pass --no_replay" in capsys.readouterr().err and not out.exists()
+
+
+def test_run_folders_that_cannot_be_trusted_are_refused(tmp_path, capsys):
+    config = _tiny()
+    not_a_folder = tmp_path / "file"
+    not_a_folder.write_text("x")
+    with pytest.raises(TrialsConfigError, match="is a file, not a folder"):
+        trials.run(config, not_a_folder, show_progress=False)
+    other = tmp_path / "other"
+    (other / "scenes").mkdir(parents=True)
+    (other / "scenes" / "keep.txt").write_text("mine")
+    with pytest.raises(TrialsConfigError, match="holds no trials run"):
+        trials.run(config, other, overwrite=True, show_progress=False)
+    assert (other / "scenes" / "keep.txt").read_text() == "mine"
+    with pytest.raises(TrialsConfigError, match="seed must be an integer"):
+        load_config(seed=-1)
+    assert trials.main(["--out", str(tmp_path / "neg"), "--seed", "-1", "--no_progress"]) == 2
+    assert not (tmp_path / "neg").exists()
+
+
+def test_a_damaged_line_before_the_last_is_refused_and_a_torn_last_line_repaired(tmp_path):
+    from experiments.trials.records import RecordsError
+
+    good = json.dumps({"type": "scene", "key": "a"})
+    path = tmp_path / "results.jsonl"
+    path.write_text(f"{good}\n{{\"type\": \"att\n{good}\n")
+    with pytest.raises(RecordsError, match="line 2 of 3 is damaged"):
+        trials.read_results(path)
+    path.write_text(f"{good}\n{good}\n{{\"type\": \"sce")
+    with pytest.warns(UserWarning, match="line 3 is torn"):
+        assert len(trials.read_results(path)) == 2

@@ -99,6 +99,8 @@ class TrialsConfig:
             fail(f"detectors must be distinct entries of {list(DETECTORS)}, got {self.detectors}")
         if self.detector.guidance not in GUIDANCE:
             fail(f"detector.guidance must be one of {list(GUIDANCE)}, got {self.detector.guidance!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**31:
+            fail(f"seed must be an integer in [0, 2^31), got {self.seed!r}")
         if not 1 <= self.scenes <= 1000:
             fail(f"scenes must be in [1, 1000], got {self.scenes}")
         if len(self.objects) != 2 or not 1 <= self.objects[0] <= self.objects[1] <= 30:

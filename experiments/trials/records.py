@@ -8,6 +8,7 @@
 import dataclasses
 import json
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -121,16 +122,30 @@ def strict_json(value):
     return value
 
 
+class RecordsError(ValueError):
+    """A results file that cannot be trusted: a damaged line before the last one."""
+
+
 def read_results(path: Path) -> list[dict]:
-    """The records of results.jsonl as dicts; a torn last line (a crash mid-write) is ignored."""
+    """The records of results.jsonl as dicts. A torn last line (a crash mid-write) is left out with a warning;
+    a damaged line anywhere else raises RecordsError with its line number, since the records after it could not
+    be told from a corrupted run."""
     if not Path(path).exists():
         return []
+    lines = Path(path).read_text().splitlines()
     records = []
-    for line in Path(path).read_text().splitlines():
+    for number, line in enumerate(lines, start=1):
         try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
+            record = json.loads(line)
+            if not isinstance(record, dict) or "type" not in record:
+                raise ValueError("not a record")
+        except ValueError as e:
+            if number == len(lines):
+                warnings.warn(f"{path}: line {number} is torn (an interrupted write); it is left out", stacklevel=2)
+                break
+            raise RecordsError(f"{path}: line {number} of {len(lines)} is damaged ({e}); the run cannot be "
+                               "resumed from it. Move the file away to start over") from e
+        records.append(record)
     return records
 
 

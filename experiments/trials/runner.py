@@ -16,7 +16,7 @@ from pathlib import Path
 from pydrake.common.yaml import yaml_dump_typed
 
 from experiments.trials.config import TrialsConfig, TrialsConfigError, config_from_text, scene_jobs
-from experiments.trials.records import append, read_results
+from experiments.trials.records import RecordsError, append, read_results
 from experiments.trials.scene import run_scene
 
 
@@ -25,16 +25,22 @@ def _prepare_out(out: Path, config: TrialsConfig, resume: bool, overwrite: bool 
     """Creates the run folder; returns the records of finished scenes to keep (resume) or [] (fresh). overwrite:
     forget an earlier run in `out` (its results, config, report and scene folders). retry_errors: also drop the
     scenes whose simulation failed, so that they are run again."""
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise TrialsConfigError(f"--out {out} is a file, not a folder: name a folder for the run")
+    file = out / "config.yaml"
+    results = out / "results.jsonl"
+    holds_run = file.exists() or results.exists()
     if overwrite and not resume:
+        if out.exists() and any(out.iterdir()) and not holds_run:
+            raise TrialsConfigError(f"--overwrite: {out} holds no trials run (no config.yaml or results.jsonl); "
+                                    "nothing in it is removed. Use an empty or new --out")
         import shutil
 
         for name in ("results.jsonl", "config.yaml", "report.md", "summary.json"):
             (out / name).unlink(missing_ok=True)
         shutil.rmtree(out / "scenes", ignore_errors=True)
+    out.mkdir(parents=True, exist_ok=True)
     text = yaml_dump_typed(config)
-    file = out / "config.yaml"
-    results = out / "results.jsonl"
     if file.exists() or results.exists():
         if not resume:
             raise TrialsConfigError(f"{out} already holds a run; pass --resume to continue it or use another --out")
@@ -44,7 +50,10 @@ def _prepare_out(out: Path, config: TrialsConfig, resume: bool, overwrite: bool 
     tmp = file.with_name(".config.yaml.tmp")
     tmp.write_text(text)
     os.replace(tmp, file)
-    records = read_results(results)
+    try:
+        records = read_results(results)
+    except RecordsError as e:
+        raise TrialsConfigError(str(e)) from e
     done = {r["key"] for r in records if r.get("type") == "scene" and not (retry_errors and "error" in r)}
     kept = [r for r in records if r.get("key") in done]
     tmp = results.with_name(".results.jsonl.tmp")  # drop the attempts of scenes to rerun
