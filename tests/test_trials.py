@@ -578,3 +578,23 @@ def test_a_damaged_line_before_the_last_is_refused_and_a_torn_last_line_repaired
     path.write_text(f"{good}\n{good}\n{{\"type\": \"sce")
     with pytest.warns(UserWarning, match="line 3 is torn"):
         assert len(trials.read_results(path)) == 2
+
+
+def test_a_second_run_on_a_live_run_folder_is_refused(tmp_path):
+    import os
+    import socket
+
+    from experiments.trials.runner import RunLock
+
+    out = tmp_path / "run"
+    out.mkdir()
+    with RunLock(out):
+        holder = (out / ".lock").read_text().strip()
+        assert holder == f"{os.getpid()}@{socket.gethostname()}"
+        with pytest.raises(TrialsConfigError, match=f"in use by the trials run of process {os.getpid()} on"):
+            trials.run(_tiny(), out, show_progress=False)
+    assert not (out / ".lock").exists()
+    # The lock of a process that is gone is taken over, with a warning.
+    (out / ".lock").write_text(f"{2**22 + 12345}@{socket.gethostname()}\n")
+    with pytest.warns(UserWarning, match="is gone; taking its lock over"), RunLock(out):
+        assert (out / ".lock").read_text().startswith(str(os.getpid()))

@@ -31,7 +31,7 @@ def _prepare_out(out: Path, config: TrialsConfig, resume: bool, overwrite: bool 
     results = out / "results.jsonl"
     holds_run = file.exists() or results.exists()
     if overwrite and not resume:
-        if out.exists() and any(out.iterdir()) and not holds_run:
+        if out.exists() and any(p.name != RunLock.NAME for p in out.iterdir()) and not holds_run:
             raise TrialsConfigError(f"--overwrite: {out} holds no trials run (no config.yaml or results.jsonl); "
                                     "nothing in it is removed. Use an empty or new --out")
         import shutil
@@ -64,6 +64,56 @@ def _prepare_out(out: Path, config: TrialsConfig, resume: bool, overwrite: bool 
 
 def _append(path: Path, record: dict) -> None:
     append(path, record)
+
+
+class RunLock:
+    """`out/.lock`, holding "pid@host" of the run that owns the folder while it runs: a second invocation on a
+    live run is refused, naming the holder; the lock of a process gone from this host is taken over with a
+    warning."""
+
+    NAME = ".lock"
+
+    def __init__(self, out: Path):
+        self.path = Path(out) / self.NAME
+
+    def __enter__(self) -> "RunLock":
+        import socket
+        import warnings
+
+        me, host = os.getpid(), socket.gethostname()
+        while True:
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                try:
+                    holder = self.path.read_text().strip()
+                except FileNotFoundError:
+                    continue  # released meanwhile
+                pid, _, where = holder.partition("@")
+                if where == host and pid.isdigit() and not _alive(int(pid)):
+                    warnings.warn(f"{self.path}: the run of process {pid} on {host} is gone; taking its lock over",
+                                  stacklevel=2)
+                    self.path.unlink(missing_ok=True)
+                    continue
+                raise TrialsConfigError(f"{self.path.parent} is in use by the trials run of process {pid} on "
+                                        f"{where or 'an unknown host'} (lock {self.path}); wait for it to end, or "
+                                        "delete the lock if that run is gone") from None
+            with os.fdopen(fd, "w") as f:
+                f.write(f"{me}@{host}\n")
+            return self
+
+    def __exit__(self, *exc) -> None:
+        self.path.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # someone else's live process
+    return True
 
 
 class OrphanedWorker(BaseException):
@@ -99,10 +149,6 @@ def run(config: TrialsConfig, out: str | os.PathLike, workers: int = 1, resume: 
         retry_errors: bool = False) -> dict:
     """Runs every unfinished scene of `config` into `out` and writes the report; returns the summary.
     retry_errors (with resume): run the scenes whose simulation failed again too."""
-    from tqdm import tqdm
-
-    from experiments.trials.report import write_report
-
     out = Path(out)
     if retry_errors and not resume:
         raise TrialsConfigError("retry_errors reruns the failed scenes of an earlier run: pass --resume with it")
@@ -120,6 +166,20 @@ def run(config: TrialsConfig, out: str | os.PathLike, workers: int = 1, resume: 
         loaded = preload_objects(config.station.objects)
     except ScenarioError as e:
         raise TrialsConfigError(f"station.objects: {e}") from e
+    if out.exists() and not out.is_dir():
+        raise TrialsConfigError(f"--out {out} is a file, not a folder: name a folder for the run")
+    out.mkdir(parents=True, exist_ok=True)
+    with RunLock(out):
+        return _run_locked(config, out, workers, resume, ray_address, show_progress, overwrite, retry_errors,
+                           loaded)
+
+
+def _run_locked(config, out: Path, workers, resume, ray_address, show_progress, overwrite, retry_errors,
+                loaded) -> dict:
+    from tqdm import tqdm
+
+    from experiments.trials.report import write_report
+
     kept = _prepare_out(out, config, resume, overwrite, retry_errors)
     (out / "objects.json").write_text(json.dumps(loaded, indent=1))
     done = {r["key"] for r in kept if r.get("type") == "scene"}
