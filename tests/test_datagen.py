@@ -167,5 +167,5 @@ def test_ray_address_without_ray_says_what_to_install(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray fails as if not installed
     with pytest.raises(SystemExit, match=r"pip install -e '\.\[ray\]'"):
         main(["--out", str(tmp_path / "d"), "--scenes", "1", "--ray_address", "auto", "--no_progress"])
-    with pytest.raises(SystemExit, match="--workers must be >= 1"):
+    with pytest.raises(SystemExit, match="--workers must be an integer >= 1"):
         main(["--out", str(tmp_path / "d"), "--workers", "0"])
