@@ -143,7 +143,6 @@ def test_resume_after_interrupt_matches_uninterrupted(data, tmp_path, monkeypatc
 def test_a_planted_training_state_is_refused_without_running_it(data, tmp_path):
     """The state a resumed training reads is loaded with weights_only=True: a pickle that would run code when
     unpickled is refused, and its code never runs."""
-    import pickle
 
     marker = tmp_path / "ran"
 
@@ -153,7 +152,7 @@ def test_a_planted_training_state_is_refused_without_running_it(data, tmp_path):
 
     out = tmp_path / "run"
     out.mkdir()
-    torch.save({"model": Planted()}, out / "log_state.pt", pickle_protocol=pickle.DEFAULT_PROTOCOL)
+    torch.save({"model": Planted()}, out / "log_state.pt", pickle_protocol=2)
     with pytest.raises(ValueError, match="unreadable training state"):
         train.run(train.load_config(text=TINY), data, out, what="log", show_progress=False)
     assert not marker.exists()
