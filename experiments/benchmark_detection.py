@@ -22,6 +22,7 @@ FlexLoG-heatmap minus the baseline scene by scene) to `--out`.
 
 import argparse
 import dataclasses
+import functools
 import hashlib
 import json
 import time
@@ -60,7 +61,13 @@ DETECTORS = ("uniform", "heatmap", "antipodal")
 
 def file_digest(path: Path) -> str:
     """The first 12 hex digits of the file's SHA-256: the records name the weights by content, so a run resumes
-    only with the weights it began with, wherever they lie."""
+    only with the weights it began with, wherever they lie. Read once per file and version in a process."""
+    stat = Path(path).stat()
+    return _digest(str(Path(path).resolve()), stat.st_mtime_ns, stat.st_size)
+
+
+@functools.lru_cache(maxsize=64)
+def _digest(path: str, mtime_ns: int, size: int) -> str:
     return "sha256:" + hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
 
 

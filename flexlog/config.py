@@ -20,9 +20,11 @@ T = TypeVar("T")
 
 
 def load_typed(schema: type[T], file: str | Path | None = None, text: str | None = None, defaults: T | None = None,
-               child_name: str | None = None, error: type[Exception] = ValueError, what: str = "config") -> T:
+               child_name: str | None = None, error: type[Exception] = ValueError, what: str = "config",
+               moved: dict[str, str] | None = None) -> T:
     """`defaults` (or `schema()`) updated by the YAML of `file` (its `child_name` entry, when given) and then of
-    `text`. Raises `error` naming `what`, the file and the offending key."""
+    `text`. Raises `error` naming `what`, the file and the offending key; `moved`: top-level keys that moved (old
+    key -> new dotted path), named with their new place."""
     config = defaults if defaults is not None else schema()
     sources = []
     if file is not None:
@@ -46,6 +48,9 @@ def load_typed(schema: type[T], file: str | Path | None = None, text: str | None
             continue
         if not isinstance(data, dict):
             raise error(f"{where}: a {what} is a YAML mapping of keys, got {type(data).__name__} {data!r}")
+        renamed = [k for k in moved or {} if k in data]
+        if renamed:
+            raise error(f"{where}: " + "; ".join(f"`{k}` is now `{moved[k]}`" for k in renamed))
         unknown = unknown_keys(data, schema)
         if unknown:
             raise error(f"{where}: unknown key(s) " + "; ".join(unknown))

@@ -37,9 +37,6 @@ class Detection:
     n_regions: int = 0
     fallback_from: str = ""
 
-    def __len__(self) -> int:
-        return len(self.grasps)
-
 
 @runtime_checkable
 class GraspDetector(Protocol):

@@ -41,7 +41,7 @@ class GraspDetectorSystem(LeafSystem):
     def __init__(self, detector: GraspDetector | None, intrinsics: Intrinsics, seed: int = 0):
         super().__init__()
         self._detector = detector if detector is not None else FlexLoG.pretrained()
-        if not callable(getattr(self._detector, "detect", None)):
+        if not isinstance(self._detector, GraspDetector):
             raise TypeError(f"detector must implement flexlog.detection.GraspDetector (a detect method), got "
                             f"{type(self._detector).__name__}")
         self._intrinsics = intrinsics

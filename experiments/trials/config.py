@@ -178,11 +178,8 @@ def load_config(file: str | None = None, text: str | None = None, **overrides) -
     """TrialsConfig from defaults, then `file`, then `text` (YAML), then the non-None `overrides`; validated.
     `overrides` are top-level fields, or the shortcuts of `MOVED_KEYS` (split, mesh_dir, planner, guidance,
     log_checkpoint, heatmap_checkpoint), which set their nested fields."""
-    if file and Path(file).is_file():
-        _check_moved(Path(file).read_text(), str(file))
-    if text:
-        _check_moved(text, "config text")
-    config = load_typed(TrialsConfig, file=file or None, text=text, error=TrialsConfigError, what="trials config")
+    config = load_typed(TrialsConfig, file=file or None, text=text, error=TrialsConfigError, what="trials config",
+                        moved=MOVED_KEYS)
     changes = {k: v for k, v in overrides.items() if v is not None}
     for key in sorted(set(changes) & set(MOVED_KEYS)):
         try:
@@ -195,19 +192,6 @@ def load_config(file: str | None = None, text: str | None = None, **overrides) -
 def config_from_text(text: str) -> TrialsConfig:
     """The config a run folder's config.yaml (or a worker's copy) holds, as it was written."""
     return load_typed(TrialsConfig, text=text, error=TrialsConfigError, what="trials config")
-
-
-def _check_moved(text: str, where: str) -> None:
-    """A TrialsConfigError naming the new key of each top-level key that moved into the nested config."""
-    import yaml  # PyYAML ships with pydrake's dependencies
-
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError:
-        return  # the loader reports it
-    moved = [k for k in MOVED_KEYS if isinstance(data, dict) and k in data]
-    if moved:
-        raise TrialsConfigError(f"{where}: " + "; ".join(f"`{k}` is now `{MOVED_KEYS[k]}`" for k in moved))
 
 
 def _replace_nested(config, path: list[str], value):

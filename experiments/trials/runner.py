@@ -22,16 +22,14 @@ from experiments.trials.scene import run_scene
 
 def _prepare_out(out: Path, config: TrialsConfig, resume: bool, overwrite: bool = False,
                  retry_errors: bool = False) -> list[dict]:
-    """Creates the run folder; returns the records of finished scenes to keep (resume) or [] (fresh). overwrite:
-    forget an earlier run in `out` (its results, config, report and scene folders). retry_errors: also drop the
-    scenes whose simulation failed, so that they are run again."""
-    if out.exists() and not out.is_dir():
-        raise TrialsConfigError(f"--out {out} is a file, not a folder: name a folder for the run")
+    """Readies the run folder (`run` made it and holds its lock); returns the records of finished scenes to keep
+    (resume) or [] (fresh). overwrite: forget an earlier run in `out` (its results, config, report and scene
+    folders). retry_errors: also drop the scenes whose simulation failed, so that they are run again."""
     file = out / "config.yaml"
     results = out / "results.jsonl"
     holds_run = file.exists() or results.exists()
     if overwrite and not resume:
-        if out.exists() and any(p.name != RunLock.NAME for p in out.iterdir()) and not holds_run:
+        if any(p.name != RunLock.NAME for p in out.iterdir()) and not holds_run:
             raise TrialsConfigError(f"--overwrite: {out} holds no trials run (no config.yaml or results.jsonl); "
                                     "nothing in it is removed. Use an empty or new --out")
         import shutil
@@ -39,7 +37,6 @@ def _prepare_out(out: Path, config: TrialsConfig, resume: bool, overwrite: bool 
         for name in ("results.jsonl", "config.yaml", "report.md", "summary.json"):
             (out / name).unlink(missing_ok=True)
         shutil.rmtree(out / "scenes", ignore_errors=True)
-    out.mkdir(parents=True, exist_ok=True)
     text = yaml_dump_typed(config)
     if file.exists() or results.exists():
         if not resume:
