@@ -12,7 +12,7 @@ DATA ?= data/corpus600
 TRAIN_OUT ?= runs/train
 WORKERS ?= 2
 
-.PHONY: setup demo station-demo test lint clean system-packages weights ablation
+.PHONY: setup demo station-demo test lint clean system-packages weights ablation soak
 
 setup: system-packages $(STAMP)
 
@@ -75,6 +75,11 @@ ablation: setup
 	  $(foreach n,$(ABL_SIZES),shapes$(n)=$(ABL_OUT)/shapes$(n)/log.pt)
 	$(PY) -m experiments.corpus_size --report $(ABL_OUT)/report/report.json --out $(ABL_OUT)/report/ap_vs_corpus_size.png \
 	  $(foreach n,$(ABL_SIZES),shapes$(n)=$(n)) default=all
+
+# The soak (docs/testing.md, "Soak"): >= 300 first picks over every split, setting and a folder of user meshes,
+# one trials process per run; resumes.
+soak: setup
+	DRAKE_ALLOW_NETWORK=none $(PY) -m experiments.soak --out runs/soak
 
 lint: setup
 	$(VENV)/bin/ruff check .
