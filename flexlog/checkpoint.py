@@ -114,6 +114,10 @@ def load_checkpoint(path: str | Path, kind: str) -> Checkpoint:
         raise CheckpointError(f"{path}: malformed checkpoint (config, state_dict and extra must be dicts)")
     if not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state_dict.items()):
         raise CheckpointError(f"{path}: malformed checkpoint (state_dict must map names to tensors)")
+    broken = [k for k, v in state_dict.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if broken:
+        raise CheckpointError(f"{path}: weights hold NaN or inf in {len(broken)} tensor(s), first {broken[:3]}: "
+                              "the training that wrote them diverged")
     return Checkpoint(config=config, state_dict=state_dict, extra=extra, kind=kind, version=version)
 
 

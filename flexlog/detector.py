@@ -28,6 +28,7 @@ from flexlog.grasp import GraspSet, nms, nms_checked
 from flexlog.gripper import GripperModel, PointChecker, collides_with_plane
 from flexlog.guidance import MASKABLE, Click, GuidanceRequest, Heatmap, Uniform, select_centres
 from flexlog.heatmap_net import HeatmapNet, load_heatmap
+from flexlog.inputs import check_detect_inputs
 from flexlog.model import LocalGraspModel
 from flexlog.pointops import fit_support_plane
 from flexlog.regions import RegionConfig, make_regions
@@ -81,8 +82,18 @@ class FlexLoGConfig:
         if not 0.0 < self.max_approach_deg <= 180.0:
             raise ValueError(f"FlexLoGConfig.max_approach_deg must be in (0, 180], got {self.max_approach_deg}")
         for name in ("max_regions", "batch_size", "max_grasps", "max_candidates", "collision_stride", "check_block"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"FlexLoGConfig.{name} must be >= 1, got {getattr(self, name)}")
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"FlexLoGConfig.{name} must be an integer >= 1, got {value!r}")
+        if isinstance(self.min_between, bool) or not isinstance(self.min_between, int) or self.min_between < 0:
+            raise ValueError(f"FlexLoGConfig.min_between must be an integer >= 0, got {self.min_between!r}")
+        for name, low, high in (("nms_distance", 0.0, 0.5), ("nms_angle_deg", 0.0, 180.0),
+                                ("plane_threshold", 0.0, 0.1)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float) or not low < value <= high:
+                raise ValueError(f"FlexLoGConfig.{name} must be in ({low:g}, {high:g}], got {value!r}")
+        if not all(isinstance(v, int | float) and np.isfinite(v) for v in self.workspace):
+            raise ValueError(f"FlexLoGConfig.workspace must hold finite numbers, got {self.workspace}")
 
 
 class FlexLoG:
@@ -90,10 +101,19 @@ class FlexLoG:
 
     def __init__(self, model: LocalGraspModel, heatmap_model: HeatmapNet | Callable | None = None,
                  config: FlexLoGConfig | None = None, gripper: GripperModel | None = None):
+        if not isinstance(model, LocalGraspModel):
+            raise TypeError(f"FlexLoG: model must be a flexlog.model.LocalGraspModel (FlexLoG.from_checkpoint loads "
+                            f"one), got {type(model).__name__}")
+        if heatmap_model is not None and not callable(heatmap_model):
+            raise TypeError(f"FlexLoG: heatmap_model must be a HeatmapNet, a callable (depth, intrinsics) -> (H, W) "
+                            f"or None, got {type(heatmap_model).__name__}")
+        if config is not None and not isinstance(config, FlexLoGConfig):
+            raise TypeError(f"FlexLoG: config must be a FlexLoGConfig, got {type(config).__name__}")
         self.model = model.eval()
         # A HeatmapNet, or any callable (depth, intrinsics) -> (H, W) heatmap (see guidance.select_centres).
         self.heatmap_model = heatmap_model.eval() if isinstance(heatmap_model, torch.nn.Module) else heatmap_model
         self.config = config or FlexLoGConfig()
+        self.config.__post_init__()  # a config changed after construction is checked here
         self.gripper = gripper or GripperModel()
 
     @staticmethod
@@ -115,8 +135,10 @@ class FlexLoG:
         none, per-stage timings and the heatmaps (`flexlog.detection.Detection`).
 
         depth: (H, W) float32 metres; rgb: optional (H, W, 3) uint8 for an RGB-D heatmap network. Heatmap guidance
-        that finds no grasp falls back to the uniform grid (`FlexLoGConfig.fallback_uniform`)."""
-        guidance = guidance if guidance is not None else Uniform()
+        that finds no grasp falls back to the uniform grid (`FlexLoGConfig.fallback_uniform`). Inputs are checked
+        first (`flexlog.inputs.check_detect_inputs`): a wrong one raises an error naming it."""
+        depth, intrinsics, guidance, X_WC, seed, rgb = check_detect_inputs(depth, intrinsics, guidance, X_WC, seed,
+                                                                           rgb)
         detection = self._detect(depth, intrinsics, guidance, X_WC, seed, rgb)
         if len(detection.grasps) == 0 and isinstance(guidance, Heatmap) and self.config.fallback_uniform:
             first = detection
@@ -189,6 +211,10 @@ class FlexLoG:
                 outputs.append(self.model(points_L[i:i + cfg.batch_size]))
         output = type(outputs[0])(*[torch.cat([getattr(o, f) for o in outputs]) for f in outputs[0]._fields])
         lap("network")
+        if not all(bool(torch.isfinite(getattr(output, f)).all()) for f in output._fields):
+            result.reason = "the Local Grasp model's output is not finite (do its weights hold NaN or inf?)"
+            timings["total"] = time.perf_counter() - start
+            return result
         grasps = decode(output, regions.centres_C[kept], regions.R_CL[kept], kept,
                         self.model.anchors_gamma.numpy(), self.model.anchors_beta.numpy(), self.model.config,
                         cfg.decode)

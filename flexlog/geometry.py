@@ -2,6 +2,8 @@
 
 Camera frame C as Drake's RgbdSensor: x right, y down, z forward (metres). Pixel (u, v) = (column, row), pixel
 centres at integer coordinates. Depth images are float32 metres; 0, NaN, inf (and negatives) mean no return.
+`check_depth` refuses images that are not: millimetres (a median of tens or more), integer sensor units, finite
+values beyond MAX_DEPTH.
 """
 
 from dataclasses import dataclass
@@ -10,9 +12,14 @@ import numpy as np
 
 from flexlog import compiled
 
+# Beyond this a finite depth is no camera's (the D435i's range ends near 10 m); a median beyond MM_MEDIAN says
+# millimetres.
+MAX_DEPTH = 100.0
+MM_MEDIAN = 20.0
+
 
 class DepthError(ValueError):
-    """The depth image is unusable (wrong shape, no valid pixel, ...)."""
+    """The depth image is unusable (wrong type, shape or units, no valid pixel, ...)."""
 
 
 @dataclass(frozen=True)
@@ -27,10 +34,22 @@ class Intrinsics:
     cy: float
 
     def __post_init__(self):
-        if self.width <= 0 or self.height <= 0:
-            raise ValueError(f"Intrinsics: width and height must be > 0, got {self.width} x {self.height}")
+        if not all(isinstance(n, int | np.integer) and not isinstance(n, bool) for n in (self.width, self.height)) \
+                or self.width <= 0 or self.height <= 0:
+            raise ValueError(f"Intrinsics: width and height must be integers > 0, got {self.width!r} x "
+                             f"{self.height!r}")
+        values = (self.fx, self.fy, self.cx, self.cy)
+        if not all(isinstance(x, int | float | np.number) and not isinstance(x, bool) and np.isfinite(x)
+                   for x in values):
+            raise ValueError(f"Intrinsics: fx, fy, cx, cy must be finite numbers, got {values}")
         if not (self.fx > 0 and self.fy > 0):
             raise ValueError(f"Intrinsics: fx and fy must be > 0, got {self.fx}, {self.fy}")
+        if self.fx < 1 or self.fy < 1:
+            raise ValueError(f"Intrinsics: fx and fy are in pixels, got {self.fx}, {self.fy} (a focal length in "
+                             "metres? multiply by pixels per metre)")
+        if not (-1 <= self.cx <= self.width and -1 <= self.cy <= self.height):
+            raise ValueError(f"Intrinsics: the principal point ({self.cx}, {self.cy}) must lie in the {self.width} x "
+                             f"{self.height} image")
 
     @staticmethod
     def from_matrix(K: np.ndarray, width: int, height: int) -> "Intrinsics":
@@ -67,8 +86,22 @@ def check_depth(depth: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
         raise DepthError(f"depth image is {depth.shape[1]} x {depth.shape[0]} but the intrinsics are for "
                          f"{intrinsics.width} x {intrinsics.height}")
     if not np.issubdtype(depth.dtype, np.floating):
-        raise DepthError(f"depth must be float metres, got dtype {depth.dtype}")
-    return depth.astype(np.float32, copy=False)
+        hint = " (integer sensor units, millimetres on a RealSense: depth.astype(np.float32) * depth_scale)" \
+            if np.issubdtype(depth.dtype, np.integer) else ""
+        raise DepthError(f"depth must be float metres, got dtype {depth.dtype}{hint}")
+    depth = depth.astype(np.float32, copy=False)
+    # A strided sample for the median: the check costs well under a millisecond on 848 x 480.
+    sample = depth[::4, ::4]
+    sample = sample[valid_depth_mask(sample)]
+    if len(sample) and float(np.median(sample)) > MM_MEDIAN:
+        raise DepthError(f"depth's median is {float(np.median(sample)):.4g}, which says millimetres: depth must be "
+                         "in metres (divide by 1000)")
+    far = np.count_nonzero(np.isfinite(depth) & (depth > MAX_DEPTH))
+    if far:
+        raise DepthError(f"depth has {far} finite pixel(s) beyond {MAX_DEPTH:g} m (largest "
+                         f"{float(depth[np.isfinite(depth)].max()):.3g}): depth must be in metres, and a pixel "
+                         "without a return 0, NaN or inf")
+    return depth
 
 
 def backproject(u: np.ndarray, v: np.ndarray, z: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:

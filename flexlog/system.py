@@ -14,9 +14,10 @@ from pydrake.systems.sensors import ImageDepth32F, ImageRgba8U
 
 from flexlog.detection import Detection, GraspDetector
 from flexlog.detector import FlexLoG
-from flexlog.geometry import Intrinsics
+from flexlog.geometry import DepthError, Intrinsics, check_depth
 from flexlog.grasp import GraspSet
-from flexlog.guidance import GuidanceRequest, Uniform
+from flexlog.guidance import Uniform
+from flexlog.inputs import InputError, check_guidance, check_intrinsics, check_pose, check_seed
 
 
 class GraspDetectorSystem(LeafSystem):
@@ -44,8 +45,8 @@ class GraspDetectorSystem(LeafSystem):
         if not isinstance(self._detector, GraspDetector):
             raise TypeError(f"detector must implement flexlog.detection.GraspDetector (a detect method), got "
                             f"{type(self._detector).__name__}")
-        self._intrinsics = intrinsics
-        self._seed = seed
+        self._intrinsics = check_intrinsics(intrinsics)
+        self._seed = check_seed(seed)
         w, h = intrinsics.width, intrinsics.height
         self._depth_port = self.DeclareAbstractInputPort("depth_image", Value(ImageDepth32F(w, h)))
         self._X_WC_port = self.DeclareAbstractInputPort("X_WC", Value(RigidTransform()))
@@ -69,13 +70,29 @@ class GraspDetectorSystem(LeafSystem):
         return self._detector
 
     def _CalcDetection(self, context, value):
-        depth = np.array(self._depth_port.Eval(context).data, copy=False)[:, :, 0]
+        k = self._intrinsics
+        image = self._depth_port.Eval(context)
+        if (image.width(), image.height()) != (k.width, k.height):
+            raise DepthError(f"GraspDetectorSystem: input port 'depth_image' is {image.width()} x {image.height()} "
+                             f"but the block's intrinsics are for {k.width} x {k.height}")
+        depth = np.array(image.data, copy=False)[:, :, 0]
         X_WC = self._X_WC_port.Eval(context).GetAsMatrix4()
-        guidance: GuidanceRequest = (self._guidance_port.Eval(context) if self._guidance_port.HasValue(context)
-                                     else Uniform())
-        rgb = (np.array(self._rgb_port.Eval(context).data, copy=False)[:, :, :3]
-               if self._rgb_port.HasValue(context) else None)
-        detection = self._detector.detect(depth, self._intrinsics, guidance, X_WC=X_WC, seed=self._seed, rgb=rgb)
+        guidance = self._guidance_port.Eval(context) if self._guidance_port.HasValue(context) else Uniform()
+        rgb = None
+        if self._rgb_port.HasValue(context):
+            rgba = self._rgb_port.Eval(context)
+            if (rgba.width(), rgba.height()) != (k.width, k.height):
+                raise InputError(f"GraspDetectorSystem: input port 'rgb_image' is {rgba.width()} x {rgba.height()} "
+                                 f"but the block's intrinsics are for {k.width} x {k.height}")
+            rgb = np.array(rgba.data, copy=False)[:, :, :3]
+        # Each port's value checked under its name: an error says which port to look at.
+        for port, check in (("depth_image", lambda: check_depth(depth, k)), ("X_WC", lambda: check_pose(X_WC)),
+                            ("guidance", lambda: check_guidance(guidance))):
+            try:
+                check()
+            except ValueError as e:
+                raise type(e)(f"GraspDetectorSystem: input port '{port}': {e}") from e
+        detection = self._detector.detect(depth, k, guidance, X_WC=X_WC, seed=self._seed, rgb=rgb)
         if not isinstance(detection, Detection):
             raise TypeError(f"{type(self._detector).__name__}.detect must return a flexlog.detection.Detection, got "
                             f"{type(detection).__name__}")

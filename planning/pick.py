@@ -22,10 +22,11 @@ from pydrake.trajectories import PiecewisePolynomial
 from scipy.spatial import cKDTree
 
 from flexlog.detection import Detection
-from flexlog.geometry import Intrinsics
+from flexlog.geometry import DepthError, Intrinsics, check_depth
 from flexlog.grasp import GraspSet
 from flexlog.gripper import PointChecker, collides_with_plane
 from flexlog.guidance import TARGETED, GuidanceRequest, Uniform
+from flexlog.inputs import check_guidance, check_intrinsics, check_pose
 from planning.collision import CollisionConfig, PlanningScene, obstacle_boxes, points_from_depth
 from planning.contact import ContactConfig, ContactVerdict, check_contacts, surface_points
 from planning.ik import X_G_FLIP, solve_grasp, solve_tool_pose
@@ -475,8 +476,15 @@ class PickAndPlaceController(LeafSystem):
     def __init__(self, scenario: Scenario, intrinsics: Intrinsics, config: PickConfig | None = None,
                  period: float = 0.02):
         super().__init__()
+        if not isinstance(scenario, Scenario):
+            raise TypeError(f"PickAndPlaceController: scenario must be a station.scenario.Scenario, got "
+                            f"{type(scenario).__name__}")
+        if config is not None and not isinstance(config, PickConfig):
+            raise TypeError(f"PickAndPlaceController: config must be a PickConfig, got {type(config).__name__}")
+        if not (isinstance(period, int | float) and 0 < period <= 1.0):
+            raise ValueError(f"PickAndPlaceController: period must be in (0, 1] s, got {period!r}")
         self._scenario = scenario
-        self._intrinsics = intrinsics
+        self._intrinsics = check_intrinsics(intrinsics)
         self._config = config or PickConfig()
         self._q_home = np.asarray(scenario.robot.q0, dtype=float)
         self._arm_state = self.DeclareVectorInputPort("ur5e.state", 12)
@@ -628,13 +636,27 @@ class PickAndPlaceController(LeafSystem):
     def _perceive_and_plan(self, context, mode: _Mode, q_now: np.ndarray, t: float) -> None:
         cfg = self._config
         detection: Detection = self._detection.Eval(context)  # evaluating runs the detector (cached per input)
+        if not isinstance(detection, Detection):
+            raise TypeError(f"PickAndPlaceController: input port 'detection' must hold a flexlog.detection.Detection, "
+                            f"got {type(detection).__name__}")
         grasps = detection.grasps
         if grasps.frame != "W":
-            raise ValueError(f"the controller's detection input must hold world-frame grasps, got frame "
-                             f"{grasps.frame!r}")
+            raise ValueError(f"PickAndPlaceController: input port 'detection' must hold world-frame grasps, got "
+                             f"frame {grasps.frame!r}")
         guidance: GuidanceRequest | None = self._guidance.Eval(context) if self._guidance.HasValue(context) else None
-        depth = np.array(self._depth.Eval(context).data, copy=False)[:, :, 0]
+        image = self._depth.Eval(context)
+        k = self._intrinsics
+        if (image.width(), image.height()) != (k.width, k.height):
+            raise DepthError(f"PickAndPlaceController: input port 'depth_image' is {image.width()} x "
+                             f"{image.height()} but the controller's intrinsics are for {k.width} x {k.height}")
+        depth = np.array(image.data, copy=False)[:, :, 0]
         X_WC = self._X_WC.Eval(context).GetAsMatrix4()
+        for port, check in (("depth_image", lambda: check_depth(depth, k)), ("X_WC", lambda: check_pose(X_WC)),
+                            ("guidance", lambda: check_guidance(guidance))):
+            try:
+                check()
+            except ValueError as e:
+                raise type(e)(f"PickAndPlaceController: input port '{port}': {e}") from e
         points_W = points_from_depth(depth, self._intrinsics, X_WC)
         obstacles = obstacle_boxes(points_W, cfg.collision)
         mode.points, mode.obstacles = points_W, obstacles

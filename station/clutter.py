@@ -32,7 +32,7 @@ from pydrake.systems.framework import DiagramBuilder
 from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
-from station.environment import BIN_INNER, TABLE_CENTRE_XY, TABLE_HALF_XY, X_WBIN, add_environment
+from station.environment import BIN_INNER, REACH, TABLE_CENTRE_XY, TABLE_HALF_XY, X_WBIN, add_environment
 from station.object_bodies import add_object
 from station.objects import ObjectModel
 from station.scenario import AUTO_BOX_SIZE, AUTO_EXTENT, ClutterConfig, Scenario, ScenarioError
@@ -57,9 +57,6 @@ BOX_LAYERS = 3.5
 # An auto region keeps this far inside the table's edge and the camera's view of it (whole objects in the image),
 # and past the bin's outer wall.
 REGION_MARGIN = 0.03
-# Horizontal distance from the robot's base within which the UR5e puts the fingertips, pointing down, on an
-# object on the table (closed-form IK: 0.91 m); an auto region's corners stay inside it.
-REACH = 0.9
 MAX_EXTENT = 1.0  # the largest clutter.extent entry a scenario accepts
 
 

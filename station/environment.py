@@ -18,6 +18,9 @@ FLOOR_Z = -0.75  # the floor under the table (m): what falls off the table comes
 BIN_INNER = (0.26, 0.30, 0.10)  # inner x, y extents and wall height (m), as in bin.sdf
 TABLE_CENTRE_XY = (0.35, 0.0)  # the table top's centre and half sizes (m), as in table.sdf; its top is z = 0
 TABLE_HALF_XY = (0.7, 0.8)
+# Horizontal distance from the robot's base within which the UR5e puts the fingertips, pointing down, on an
+# object on the table (closed-form IK: 0.91 m).
+REACH = 0.9
 
 
 def make_parser(plant: MultibodyPlant) -> Parser:

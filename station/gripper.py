@@ -35,6 +35,10 @@ class GripperDriver(LeafSystem):
 
     def __init__(self, period: float, width0: float, speed: float = 0.1, kp: float = FINGER_KP):
         super().__init__()
+        if not (isinstance(period, int | float) and 0 < period <= 1.0):
+            raise ValueError(f"GripperDriver: period must be in (0, 1] s, got {period!r}")
+        if not (isinstance(width0, int | float) and np.isfinite(width0)):
+            raise ValueError(f"GripperDriver: width0 must be a finite opening (m), got {width0!r}")
         if not gripper_model.SPEED_MIN <= speed <= gripper_model.SPEED_MAX:
             raise ValueError(f"gripper speed must be in [{gripper_model.SPEED_MIN}, {gripper_model.SPEED_MAX}]"
                              f" m/s, got {speed}")
@@ -69,7 +73,10 @@ class GripperDriver(LeafSystem):
     def _CalcDesiredState(self, context, output: BasicVector):
         ref = context.get_discrete_state(self._ref).GetAtIndex(0)
         target = self._commanded_width(context)
-        force = float(np.clip(self._force_port.Eval(context)[0], gripper_model.FORCE_MIN, gripper_model.FORCE_MAX))
+        force = float(self._force_port.Eval(context)[0])
+        if not np.isfinite(force):
+            raise ValueError(f"gripper.force_limit must be finite, got {force}")
+        force = float(np.clip(force, gripper_model.FORCE_MIN, gripper_model.FORCE_MAX))
         width = float(self._state_port.Eval(context)[0])
         q_ref, q = ref / 2.0, width / 2.0
         band = 2.0 * force / self._kp  # joint force 2F at the edge of the band

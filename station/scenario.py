@@ -17,7 +17,9 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.plant import MultibodyPlantConfig
 
 from flexlog.config import load_typed
+from station import ur5e
 from station.depth_noise import DepthNoiseConfig
+from station.environment import REACH, TABLE_CENTRE_XY, TABLE_HALF_XY
 
 # UR5e home: arm raised over the table, tool pointing down, out of the camera's view of the workspace.
 UR5E_HOME = [0.0, -1.9, 1.9, -1.571, -1.571, 0.0]
@@ -221,6 +223,9 @@ class RobotConfig:
         _check(0.02 <= self.gripper_speed <= 0.15, "robot.gripper_speed must be in [0.02, 0.15] m/s")
         _check(all(k > 0 for k in self.arm_kp) and all(k >= 0 for k in self.arm_kd),
                "robot.arm_kp must be > 0 and robot.arm_kd >= 0")
+        outside = [i for i, q in enumerate(self.q0) if not ur5e.Q_LOWER[i] <= q <= ur5e.Q_UPPER[i]]
+        _check(not outside, f"robot.q0 joint(s) {outside} outside the UR5e's limits (rad; the elbow +-pi, the rest "
+               f"+-2 pi), got {self.q0}")
 
 
 def _default_plant_config() -> MultibodyPlantConfig:
@@ -247,6 +252,43 @@ class Scenario:
         _check(0 <= self.seed < 2**31, f"seed must be in [0, 2^31), got {self.seed}")
         _check(self.plant.time_step > 0, "plant.time_step must be > 0 (the station needs a discrete plant)")
         _check(self.plant.time_step <= 0.005, f"plant.time_step must be <= 0.005 s, got {self.plant.time_step}")
+        check_geometry(self)
+
+
+def check_geometry(scenario: "Scenario") -> None:
+    """ScenarioError unless the cell makes physical sense: the camera above the table and within 3 m of it, the
+    clutter centre on the table top, within the robot's reach and inside the camera's image and depth range, a
+    given clutter extent on the table and within reach."""
+    camera, clutter = scenario.camera, scenario.clutter
+    position = np.asarray(camera.mount.position, float)
+    _check(position[2] > 0.05, f"camera.mount.position {camera.mount.position} is not above the table top (z = 0 m): "
+           "z must be > 0.05 m")
+    _check(np.linalg.norm(position[:2] - TABLE_CENTRE_XY) <= 3.0 and position[2] <= 3.0,
+           f"camera.mount.position {camera.mount.position} is more than 3 m from the table: positions are in metres")
+    centre = np.asarray(clutter.center, float)
+    lo, hi = np.subtract(TABLE_CENTRE_XY, TABLE_HALF_XY), np.add(TABLE_CENTRE_XY, TABLE_HALF_XY)
+    _check(bool(np.all(centre >= lo) and np.all(centre <= hi)),
+           f"clutter.center {clutter.center} is off the table top (x in [{lo[0]:g}, {hi[0]:g}], y in [{lo[1]:g}, "
+           f"{hi[1]:g}] m)")
+    _check(float(np.hypot(*centre)) <= REACH, f"clutter.center {clutter.center} is {np.hypot(*centre):.2f} m from "
+           f"the robot's base, beyond its reach ({REACH} m)")
+    X_CW = camera.mount.X_WC().inverse()
+    p_C = X_CW @ np.array([centre[0], centre[1], 0.0])
+    u = camera.focal_x * p_C[0] / p_C[2] + camera.cx if p_C[2] > 0 else -1.0
+    v = camera.focal_y * p_C[1] / p_C[2] + camera.cy if p_C[2] > 0 else -1.0
+    _check(p_C[2] > 0 and 0 <= u < camera.width and 0 <= v < camera.height,
+           f"clutter.center {clutter.center} is outside the camera's image: point camera.mount.target at the objects")
+    distance = float(np.linalg.norm(p_C))
+    _check(camera.min_depth <= distance <= camera.max_depth,
+           f"clutter.center is {distance:.2f} m from the camera, outside its depth range [camera.min_depth, "
+           f"camera.max_depth] = [{camera.min_depth}, {camera.max_depth}] m")
+    if clutter.extent:
+        corners = centre + np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * np.asarray(clutter.extent) / 2
+        _check(bool(np.all(corners >= lo) and np.all(corners <= hi)),
+               f"clutter.extent {clutter.extent} around {clutter.center} reaches off the table top")
+        _check(float(np.hypot(corners[:, 0], corners[:, 1]).max()) <= REACH,
+               f"clutter.extent {clutter.extent} around {clutter.center} reaches beyond the robot's reach ({REACH} m "
+               "from its base)")
 
 
 def validate(config) -> None:

@@ -78,10 +78,11 @@ import numpy as np
 from scipy import ndimage
 
 from flexlog.detection import Detection
-from flexlog.geometry import DepthError, Intrinsics, check_depth, project, valid_depth_mask
+from flexlog.geometry import DepthError, Intrinsics, project, valid_depth_mask
 from flexlog.grasp import DEFAULT_HEIGHT, GraspSet, nms_checked
 from flexlog.gripper import GripperModel, PointChecker, collides_with_plane, gripper_boxes
 from flexlog.guidance import GuidanceRequest, Heatmap, Uniform, select_centres
+from flexlog.inputs import check_count, check_detect_inputs
 from flexlog.pointops import fit_support_plane
 
 _SLAB_LINES = 5  # profile lines across the finger height
@@ -225,13 +226,9 @@ class AntipodalDetector:
             clock = now
 
         frame = "W" if X_WC is not None else "C"
-        if X_WC is not None:
-            X_WC = np.asarray(X_WC, dtype=np.float64)
-            if X_WC.shape != (4, 4) or not np.all(np.isfinite(X_WC)):
-                raise ValueError(f"X_WC must be a finite 4x4 pose, got shape {X_WC.shape}")
-        if int(max_grasps) < 0:
-            raise ValueError(f"max_grasps must be >= 0, got {max_grasps}")
-        depth = check_depth(depth, intrinsics)
+        depth, intrinsics, guidance, X_WC, seed, rgb = check_detect_inputs(depth, intrinsics, guidance, X_WC, seed,
+                                                                           rgb)
+        max_grasps = check_count(max_grasps, "max_grasps")
         valid = valid_depth_mask(depth)
         if not valid.any():
             raise DepthError("depth image has no valid pixel (all 0, NaN or inf)")
