@@ -124,3 +124,16 @@ def check_workers(workers, force: bool = False, what: str = "--workers") -> int:
         raise ValueError(f"{what} {workers} exceeds this machine's {cores} CPU cores; pass --force_workers to start "
                          "that many processes anyway")
     return workers
+
+
+class OutFolderError(ValueError):
+    """An output folder that cannot take this run: a file, or one written by a different config."""
+
+
+def check_out_folder(out, what: str = "--out") -> Path:
+    """`out` as a Path, or OutFolderError naming `what` when it exists and is not a folder (checked before anything
+    is written there)."""
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise OutFolderError(f"{what} {path} is a file, not a folder: name a folder")
+    return path

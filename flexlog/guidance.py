@@ -160,9 +160,14 @@ class Mask:
 
     def __post_init__(self):
         mask = np.asarray(self.mask)
+        if mask.ndim != 2:
+            raise GuidanceError(f"Mask.mask must be an (H, W) image, got shape {mask.shape}")
         if mask.dtype != bool:
             if not (np.issubdtype(mask.dtype, np.integer) or np.issubdtype(mask.dtype, np.floating)):
                 raise GuidanceError(f"Mask.mask must be a bool (or 0/1) array, got dtype {mask.dtype}")
+            if not np.all(np.isfinite(mask)):
+                raise GuidanceError("Mask.mask holds NaN or inf: a mask is bool, or numbers whose nonzero pixels "
+                                    "are the target")
             mask = mask != 0
         mask = mask.copy()
         mask.flags.writeable = False

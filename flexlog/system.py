@@ -14,7 +14,7 @@ from pydrake.systems.sensors import ImageDepth32F, ImageRgba8U
 
 from flexlog.detection import Detection, GraspDetector
 from flexlog.detector import FlexLoG
-from flexlog.geometry import DepthError, Intrinsics, check_depth
+from flexlog.geometry import DepthError, Intrinsics, check_depth, valid_depth_mask
 from flexlog.grasp import GraspSet
 from flexlog.guidance import Uniform
 from flexlog.inputs import InputError, check_guidance, check_intrinsics, check_pose, check_seed
@@ -92,6 +92,10 @@ class GraspDetectorSystem(LeafSystem):
                 check()
             except ValueError as e:
                 raise type(e)(f"GraspDetectorSystem: input port '{port}': {e}") from e
+        if not valid_depth_mask(depth).any():  # a blank frame is no grasp, not a failed simulation
+            value.set_value(Detection(GraspSet.empty("W"), reason="input port 'depth_image' has no valid pixel (all 0, "
+                                      "NaN or inf)", timings={"total": 0.0}))
+            return
         detection = self._detector.detect(depth, k, guidance, X_WC=X_WC, seed=self._seed, rgb=rgb)
         if not isinstance(detection, Detection):
             raise TypeError(f"{type(self._detector).__name__}.detect must return a flexlog.detection.Detection, got "

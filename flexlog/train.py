@@ -26,6 +26,7 @@ import dataclasses
 import json
 import math
 import os
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,7 +37,7 @@ from pydrake.common.yaml import yaml_dump_typed
 
 from flexlog.anchors import AnchorShifter, anchor_targets
 from flexlog.checkpoint import atomic_torch_save, load_log, save_log
-from flexlog.config import load_typed
+from flexlog.config import check_out_folder, load_typed
 from flexlog.heatmap_net import HeatmapConfig, HeatmapNet, heatmap_loss, save_heatmap
 from flexlog.loss import LOSS_TERMS, LoGLoss, LoGTargets, LossWeights
 from flexlog.model import LocalGraspModel, LoGConfig
@@ -655,11 +656,13 @@ def run(config: TrainConfig, data_folder: str | os.PathLike, out: str | os.PathL
     there: the same code path); returns their checkpoint paths."""
     _check(what in ("both", "log", "heatmap"), f"what must be 'both', 'log' or 'heatmap', got {what!r}")
     torch_device = resolve_device(device)
-    out = Path(out)
+    out = check_out_folder(out)
+    if not Path(data_folder).is_dir():
+        raise FileNotFoundError(f"--data {data_folder}: folder not found (python -m flexlog.data writes one)")
+    data = TrainingData(data_folder, need_views=what != "log")  # read before anything is written to `out`
     _prepare_out(out, config)
     if config.threads:
         torch.set_num_threads(config.threads)
-    data = TrainingData(data_folder, need_views=what != "log")
     print(f"{data.folder}: {len(data)} regions in {len(data.shards)} shards")
     paths = {}
     if what in ("both", "log"):
@@ -680,8 +683,15 @@ def main(argv=None) -> None:
     parser.add_argument("--device", default="cpu", help="cpu (default), or cuda / cuda:N to train on a GPU")
     parser.add_argument("--no_progress", action="store_true")
     args = parser.parse_args(argv)
-    paths = run(load_config(args.config_file, args.config_text), args.data, args.out, args.what,
-                show_progress=not args.no_progress, device=args.device)
+    try:
+        paths = run(load_config(args.config_file, args.config_text), args.data, args.out, args.what,
+                    show_progress=not args.no_progress, device=args.device)
+    except (ValueError, FileNotFoundError) as e:  # configs, data, device, --out, a training state: named inside
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from e
+    except FloatingPointError as e:  # the loss diverged: the checkpoints written so far stay
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(1) from e
     for name, path in paths.items():
         print(f"{name}: {path}")
 

@@ -16,6 +16,7 @@ from pydrake.common.yaml import yaml_dump_typed
 from pydrake.math import RigidTransform
 
 from flexlog.config import load_typed
+from station.environment import TABLE_CENTRE_XY, TABLE_HALF_XY
 from station.objects import ObjectModel, library, user_mesh
 from station.scenario import ObjectsConfig, ScenarioError
 
@@ -72,7 +73,29 @@ def save_scene(scene: Scene, path: str | Path) -> Path:
 
 
 def load_scene(path: str | Path) -> Scene:
-    return load_typed(Scene, file=path, error=ScenarioError, what="scene")
+    """The scene of a file written by `save_scene`; ScenarioError naming the file, the object and the field for
+    anything a station cannot be built from (no source, a pose that is not finite, not a unit quaternion or off
+    the table)."""
+    scene = load_typed(Scene, file=path, error=ScenarioError, what="scene")
+    lo, hi = np.subtract(TABLE_CENTRE_XY, TABLE_HALF_XY), np.add(TABLE_CENTRE_XY, TABLE_HALF_XY)
+    for i, o in enumerate(scene.objects):
+        where = f"{path}: objects[{i}]"
+        if bool(o.name) == bool(o.mesh_file):
+            raise ScenarioError(f"{where}: give exactly one of name (a library object) and mesh_file")
+        t, q = np.asarray(o.translation, float), np.asarray(o.quaternion_wxyz, float)
+        if t.shape != (3,) or not np.all(np.isfinite(t)):
+            raise ScenarioError(f"{where}.translation must be 3 finite numbers (m), got {o.translation}")
+        if q.shape != (4,) or not np.all(np.isfinite(q)) or not abs(np.linalg.norm(q) - 1.0) < 1e-3:
+            raise ScenarioError(f"{where}.quaternion_wxyz must be a unit quaternion (w, x, y, z), got "
+                                f"{o.quaternion_wxyz}")
+        if not (np.all(t[:2] >= lo) and np.all(t[:2] <= hi) and -0.05 <= t[2] <= 1.0):
+            raise ScenarioError(f"{where}.translation {o.translation} is not on the table (x in [{lo[0]:g}, "
+                                f"{hi[0]:g}], y in [{lo[1]:g}, {hi[1]:g}], z in [-0.05, 1] m)")
+        if not (o.mesh_scale > 0 and 50 <= o.mesh_density <= 20000 and 0 < o.mesh_friction <= 2
+                and 0 <= o.mesh_mass <= 50):
+            raise ScenarioError(f"{where}: mesh_scale must be > 0, mesh_density in [50, 20000] kg/m^3, "
+                                "mesh_friction in (0, 2], mesh_mass in [0, 50] kg")
+    return scene
 
 
 def choose_objects(config: ObjectsConfig, seed: int) -> list[SceneObject]:

@@ -159,13 +159,15 @@ def test_objects_are_annotated_ahead_over_the_workers(tmp_path):
     assert again["failed"] == [] and again["seconds"] < report["seconds"]  # read from the cache
 
 
-def test_ray_address_without_ray_says_what_to_install(tmp_path, monkeypatch):
+def test_ray_address_without_ray_says_what_to_install(tmp_path, monkeypatch, capsys):
     import sys
 
     from flexlog.data.__main__ import main
 
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray fails as if not installed
-    with pytest.raises(SystemExit, match=r"pip install -e '\.\[ray\]'"):
+    with pytest.raises(SystemExit) as info:
         main(["--out", str(tmp_path / "d"), "--scenes", "1", "--ray_address", "auto", "--no_progress"])
-    with pytest.raises(SystemExit, match="--workers must be an integer >= 1"):
+    assert info.value.code == 2 and "pip install -e '.[ray]'" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as info:
         main(["--out", str(tmp_path / "d"), "--workers", "0"])
+    assert info.value.code == 2 and "--workers must be an integer >= 1" in capsys.readouterr().err

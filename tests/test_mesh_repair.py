@@ -230,16 +230,16 @@ def test_ycb_names_go_through_the_library_and_the_scene():
         library.make_object("ycb/no_such_thing")
 
 
-def test_training_data_refuses_the_evaluation_splits(tmp_path):
+def test_training_data_refuses_the_evaluation_splits(tmp_path, capsys):
     from flexlog.data import __main__ as datagen
     from flexlog.data.generate import load_config
 
     for split in ("ycb", "novel"):
         with pytest.raises(ValueError, match=f"split '{split}' is held out for evaluation"):
             load_config(text=f"{{split: {split}}}")
-    with pytest.raises(SystemExit, match="held out for evaluation") as info:
+    with pytest.raises(SystemExit) as info:
         datagen.main(["--out", str(tmp_path / "data"), "--config_text", "{split: ycb}"])
-    assert info.value.code != 0
+    assert info.value.code == 2 and "held out for evaluation" in capsys.readouterr().err
     assert not (tmp_path / "data").exists()
 
 

@@ -48,6 +48,10 @@ def main(argv=None) -> int:
     if args.resume and config_file is None and args.config_text is None and all(
             v is None for v in overrides.values()):
         config_file = str(args.out / "config.yaml")  # `--resume` alone continues the run with its own config
+        if not Path(config_file).is_file():
+            print(f"error: --resume: {args.out} holds no run (no config.yaml); start one without --resume",
+                  file=sys.stderr)
+            return 2
     try:
         try:
             check_workers(args.workers, args.force_workers)

@@ -3,8 +3,9 @@
 Resumable: rerun the same command to finish the missing shards (see flexlog.data.generate)."""
 
 import argparse
+import sys
 
-from flexlog.config import check_workers
+from flexlog.config import OutFolderError, check_out_folder, check_workers
 from flexlog.data.generate import RayNotInstalled, load_config, run
 
 
@@ -31,17 +32,16 @@ def main(argv=None) -> None:
         config = load_config(args.config_file, args.config_text, seed=args.seed, scenes=args.scenes,
                              shard_size=args.shard_size, views_per_scene=args.views_per_scene, objects=args.objects,
                              regions_per_view=args.regions_per_view)
-    except ValueError as e:
-        raise SystemExit(f"error: {e}") from e
-    try:
         check_workers(args.workers, args.force_workers)
-    except ValueError as e:
-        raise SystemExit(f"error: {e}") from e
+        check_out_folder(args.out)
+    except ValueError as e:  # every check runs before anything is written to --out
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from e
     try:
         run(config, args.out, workers=args.workers, show_progress=not args.no_progress, ray_address=args.ray_address)
-    except RayNotInstalled as e:
-        raise SystemExit(f"error: {e}") from e
-
+    except (RayNotInstalled, OutFolderError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from e
 
 if __name__ == "__main__":
     main()

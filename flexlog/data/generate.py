@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 from pydrake.common.yaml import yaml_dump_typed
 
-from flexlog.config import load_typed
+from flexlog.config import OutFolderError, check_out_folder, load_typed
 from flexlog.data.annotate import AnnotationConfig
 from flexlog.loss import LoGTargets
 from flexlog.regions import RegionConfig
@@ -95,7 +95,11 @@ class DatagenConfig:
     cache_dir: str = ""
 
     def __post_init__(self):
+        _check(not isinstance(self.seed, bool) and isinstance(self.seed, int) and 0 <= self.seed < 2**31,
+               f"seed must be an integer in [0, 2^31), got {self.seed!r}")
         _check(self.scenes >= 1, f"scenes must be >= 1, got {self.scenes}")
+        _check(self.scenes <= 1_000_000, f"scenes must be <= 1,000,000, got {self.scenes}")
+        _check(0.1 <= self.settle_time <= 20.0, f"settle_time must be in [0.1, 20] s, got {self.settle_time}")
         _check(self.shard_size >= 1, f"shard_size must be >= 1, got {self.shard_size}")
         _check(self.views_per_scene >= 1, f"views_per_scene must be >= 1, got {self.views_per_scene}")
         _check(1 <= self.objects <= 30, f"objects must be in [1, 30], got {self.objects}")
@@ -310,7 +314,7 @@ def _prepare_out(config: DatagenConfig, out: Path) -> None:
             # A key the older file lacks matches when the new value is its default (fields added since).
             keys = sorted(k for k in set(a) | set(b) if a.get(k, defaults.get(k)) != b.get(k))
             if keys:
-                raise ValueError(f"{file} was written by a different config (differing keys: {keys}); use another "
+                raise OutFolderError(f"{file} was written by a different config (differing keys: {keys}); use another "
                                  "--out or the same config to resume")
     else:
         tmp = file.with_name(".config.yaml.tmp")
@@ -372,7 +376,7 @@ def run(config: DatagenConfig, out: str | os.PathLike, workers: int = 1, show_pr
     instead; its nodes need no shared disk (annotations and shards travel through Ray)."""
     from tqdm import tqdm
 
-    out = Path(out)
+    out = check_out_folder(out)
     _prepare_out(config, out)
     todo = [i for i in range(config.n_shards) if not shard_done(shard_path(out, i))]
     skipped = config.n_shards - len(todo)
