@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 from pydrake.math import RigidTransform
+from pydrake.systems.analysis import Simulator
 from pydrake.systems.sensors import ImageDepth32F
 
 from experiments.trials import TrialsConfigError
@@ -22,13 +23,17 @@ from experiments.trials.records import RecordsError, read_results
 from flexlog.baselines import AntipodalConfig, AntipodalDetector
 from flexlog.checkpoint import CheckpointError, load_log, save_log
 from flexlog.data.__main__ import main as data_main
+from flexlog.detection import Detection
 from flexlog.detector import SHIPPED_HEATMAP, SHIPPED_LOG, FlexLoG, FlexLoGConfig
 from flexlog.geometry import DepthError, Intrinsics
+from flexlog.grasp import GraspSet
 from flexlog.guidance import Box, Click, GuidanceError, Heatmap, Mask, Uniform
 from flexlog.heatmap_net import load_heatmap
 from flexlog.inputs import InputError
 from flexlog.system import GraspDetectorSystem
 from flexlog.train import main as train_main
+from planning.pick import PickAndPlaceController
+from station.gripper import GripperDriver
 from station.objects.user_mesh import MeshLoadError, load_mesh_object, mesh_files_in
 from station.scenario import ScenarioError, load_scenario
 from station.scene import load_scene
@@ -353,6 +358,65 @@ def test_detector_block_says_a_blank_frame_has_no_grasp():
     system.GetInputPort("X_WC").FixValue(context, RigidTransform(X_WC))
     detection = system.GetOutputPort("detection").Eval(context)
     assert len(detection.grasps) == 0 and "'depth_image' has no valid pixel" in detection.reason
+
+
+@functools.cache
+def _demo_scenario():
+    return load_scenario("demo")
+
+
+def _controller_fails(**changes):
+    """Runs the pick controller alone on fixed inputs until its first perception; the error it raises."""
+    scenario = _demo_scenario()
+    camera = scenario.camera
+    k = Intrinsics(camera.width, camera.height, camera.focal_x, camera.focal_y, camera.cx, camera.cy)
+    controller = PickAndPlaceController(scenario, k)
+    context = controller.CreateDefaultContext()
+    depth = changes.get("depth", np.full(k.shape, 0.7, np.float32))
+    image = ImageDepth32F(depth.shape[1], depth.shape[0])
+    image.mutable_data[:, :, 0] = depth
+    values = {"ur5e.state": np.r_[scenario.robot.q0, np.zeros(6)], "gripper.state": [0.085, 0.0],
+              "detection": changes.get("detection", Detection(GraspSet.empty("W"))), "depth_image": image,
+              "X_WC": changes.get("X_WC", camera.mount.X_WC()), "guidance": changes.get("guidance", Uniform())}
+    for name, value in values.items():
+        controller.GetInputPort(name).FixValue(context, value)
+    Simulator(controller, context).AdvanceTo(2.0)
+
+
+def _gripper_driver_fails(position, force):
+    driver = GripperDriver(period=0.01, width0=0.085)
+    context = driver.CreateDefaultContext()
+    driver.GetInputPort("position").FixValue(context, [position])
+    driver.GetInputPort("force_limit").FixValue(context, [force])
+    driver.GetInputPort("state").FixValue(context, [0.08, 0.0])
+    driver.GetOutputPort("finger_desired_state").Eval(context)
+
+
+# (id, a call, error class, word): the other Drake blocks' ports and constructors.
+BLOCK_CASES = [
+    ("controller detection of the wrong type", lambda: _controller_fails(detection="grasps"), TypeError,
+     "'detection'"),
+    ("controller camera-frame grasps", lambda: _controller_fails(detection=Detection()), ValueError, "world-frame"),
+    ("controller depth of another size", lambda: _controller_fails(depth=np.full((48, 64), 0.7, np.float32)),
+     DepthError, "'depth_image'"),
+    ("controller depth in millimetres", lambda: _controller_fails(depth=np.full((480, 848), 700.0, np.float32)),
+     DepthError, "millimetres"),
+    ("controller camera pose in millimetres", lambda: _controller_fails(X_WC=RigidTransform([980.0, 0.0, 620.0])),
+     InputError, "'X_WC'"),
+    ("controller guidance of the wrong type", lambda: _controller_fails(guidance=42), GuidanceError, "'guidance'"),
+    ("controller scenario a name", lambda: PickAndPlaceController("demo", K), TypeError, "Scenario"),
+    ("controller period 0", lambda: PickAndPlaceController(_demo_scenario(), K, period=0.0), ValueError, "period"),
+    ("gripper force NaN", lambda: _gripper_driver_fails(0.05, float("nan")), ValueError, "force_limit"),
+    ("gripper position NaN", lambda: _gripper_driver_fails(float("nan"), 40.0), ValueError, "gripper.position"),
+    ("gripper driver period 0", lambda: GripperDriver(0.0, 0.085), ValueError, "period"),
+]
+
+
+@pytest.mark.parametrize("name, call, error, word", BLOCK_CASES, ids=[c[0] for c in BLOCK_CASES])
+def test_blocks_refuse(name, call, error, word):
+    with pytest.raises(error) as info:
+        call()
+    assert word.lower() in str(info.value).lower(), str(info.value)
 
 
 # (id, trials CLI arguments after --out, word of the error on stderr); each exits 2 and writes nothing.
