@@ -19,12 +19,13 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.trajectories import PiecewisePolynomial
 
+from flexlog.config import check_out_folder
 from station import images
 from station.clutter import scene_for
 from station.drive import drive_station
 from station.kinematics import solve_tool_pose
-from station.meshcat_tools import save_replay, start_meshcat
-from station.scenario import Scenario, dump_scenario, load_scenario
+from station.meshcat_tools import meshcat_allowed, save_replay, start_meshcat
+from station.scenario import Scenario, ScenarioError, dump_scenario, load_scenario
 from station.scene import save_scene
 from station.station import make_station_with_parts
 
@@ -147,7 +148,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config_text", default=None, help="YAML overrides, e.g. 'seed: 3'")
     parser.add_argument("--no_meshcat", action="store_true", help="skip Meshcat and the replay")
     args = parser.parse_args(argv)
-    scenario = load_scenario(name=args.config_name, file=args.config_file, text=args.config_text)
+    try:  # everything checked before anything is written to --out_dir
+        scenario = load_scenario(name=args.config_name, file=args.config_file, text=args.config_text)
+        check_out_folder(args.out_dir, "--out_dir")
+        if not args.no_meshcat and not meshcat_allowed():
+            raise ValueError("Meshcat is disabled here (DRAKE_ALLOW_NETWORK); pass --no_meshcat")
+    except (ScenarioError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     run(scenario, args.out_dir, use_meshcat=not args.no_meshcat)
     return 0
 

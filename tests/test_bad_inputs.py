@@ -463,6 +463,27 @@ def test_trials_cli_refuses_an_out_that_is_a_file_or_not_a_run(tmp_path, capsys)
     assert "resume" in capsys.readouterr().err.lower()
 
 
+# (id, station demo CLI arguments after --out_dir, word); each exits 2 and writes nothing.
+STATION_CLI_CASES = [
+    ("negative seed", ["--config_text", "seed: -1", "--no_meshcat"], "seed"),
+    ("unknown scenario", ["--config_name", "kitchen", "--no_meshcat"], "kitchen"),
+    ("camera under the table", ["--config_text", "{camera: {mount: {position: [0.9, 0, -0.2]}}}", "--no_meshcat"],
+     "above the table"),
+    ("Meshcat disabled offline", [], "--no_meshcat"),
+]
+
+
+@pytest.mark.parametrize("name, argv, word", STATION_CLI_CASES, ids=[c[0] for c in STATION_CLI_CASES])
+def test_station_cli_refuses_before_writing(tmp_path, capsys, monkeypatch, name, argv, word):
+    from station.__main__ import main as station_main
+
+    monkeypatch.setenv("DRAKE_ALLOW_NETWORK", "none")
+    out = tmp_path / "demo"
+    assert station_main(["--out_dir", str(out), *argv]) == 2
+    assert word.lower() in capsys.readouterr().err.lower()
+    assert not out.exists()
+
+
 def test_torn_record_in_the_middle_is_refused_with_its_line(tmp_path):
     file = tmp_path / "results.jsonl"
     file.write_text('{"type": "scene", "format": 2, "key": "a"}\n{"type": "att\n{"type": "scene"}\n')
