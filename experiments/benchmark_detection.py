@@ -381,6 +381,16 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"checkpoint not found: {path}")
     if args.resume and args.overwrite:
         parser.error("--resume and --overwrite exclude each other")
+    if not 1 <= args.scenes <= 10_000:
+        parser.error(f"--scenes must be in [1, 10000], got {args.scenes}")
+    if not 1 <= args.objects <= 30:
+        parser.error(f"--objects must be in [1, 30], got {args.objects}")
+    if not 0 <= args.seed_offset < 2**31 - 10_000:
+        parser.error(f"--seed_offset must be an integer in [0, 2^31 - 10000), got {args.seed_offset}")
+    if not 1 <= args.k_regions <= 4096:
+        parser.error(f"--k_regions must be in [1, 4096], got {args.k_regions}")
+    if args.out.exists() and not args.out.is_dir():
+        parser.error(f"--out {args.out} is a file, not a folder: name a folder")
     if (args.out / RECORDS).exists() and not (args.resume or args.overwrite):
         parser.error(f"{args.out / RECORDS} holds an earlier run: pass --resume, --overwrite or another --out")
     for depth in args.decode_depths:

@@ -484,6 +484,31 @@ def test_station_cli_refuses_before_writing(tmp_path, capsys, monkeypatch, name,
     assert not out.exists()
 
 
+# (id, detection benchmark CLI arguments after --out, word); each exits 2 and writes nothing.
+BENCHMARK_CLI_CASES = [
+    ("scenes 0", ["--scenes", "0"], "--scenes"),
+    ("objects 0", ["--objects", "0"], "--objects"),
+    ("negative seed offset", ["--seed_offset", "-1"], "--seed_offset"),
+    ("k regions 0", ["--k_regions", "0"], "--k_regions"),
+    ("negative decode depth", ["--decode_depths", "-0.01"], "--decode_depths"),
+    ("ablation without a label", ["--ablation", "log.pt"], "LABEL=LOG.pt"),
+    ("checkpoint missing", ["--log_checkpoint", "/nonexistent/log.pt"], "not found"),
+    ("resume and overwrite", ["--resume", "--overwrite"], "exclude"),
+]
+
+
+@pytest.mark.parametrize("name, argv, word", BENCHMARK_CLI_CASES, ids=[c[0] for c in BENCHMARK_CLI_CASES])
+def test_benchmark_cli_refuses_before_writing(tmp_path, capsys, name, argv, word):
+    from experiments.benchmark_detection import main as benchmark_main
+
+    out = tmp_path / "bench"
+    with pytest.raises(SystemExit) as info:
+        benchmark_main(["--out", str(out), *argv])
+    assert info.value.code == 2
+    assert word.lower() in capsys.readouterr().err.lower()
+    assert not out.exists()
+
+
 def test_torn_record_in_the_middle_is_refused_with_its_line(tmp_path):
     file = tmp_path / "results.jsonl"
     file.write_text('{"type": "scene", "format": 2, "key": "a"}\n{"type": "att\n{"type": "scene"}\n')
