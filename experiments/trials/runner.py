@@ -15,7 +15,7 @@ from pathlib import Path
 
 from pydrake.common.yaml import yaml_dump_typed
 
-from experiments.trials.config import TrialsConfig, TrialsConfigError, config_from_text, scene_jobs
+from experiments.trials.config import TrialsConfig, TrialsConfigError, config_from_text, scenario_for, scene_jobs
 from experiments.trials.records import RecordsError, append, read_results
 from experiments.trials.scene import run_scene
 
@@ -165,10 +165,36 @@ def run(config: TrialsConfig, out: str | os.PathLike, workers: int = 1, resume: 
         raise TrialsConfigError(f"station.objects: {e}") from e
     if out.exists() and not out.is_dir():
         raise TrialsConfigError(f"--out {out} is a file, not a folder: name a folder for the run")
+    check_scenes_fit(config)
     out.mkdir(parents=True, exist_ok=True)
     with RunLock(out):
         return _run_locked(config, out, workers, resume, ray_address, show_progress, overwrite, retry_errors,
                            loaded)
+
+
+def check_scenes_fit(config: TrialsConfig) -> None:
+    """TrialsConfigError naming the first scene whose objects no clutter region on the table holds (too many, or
+    too large, for the camera's view within the robot's reach), before any scene is simulated. Each object is
+    loaded once (a user mesh's collision pieces are then cached for the scenes)."""
+    from station.clutter import ClutterError, clutter_region
+    from station.scene import choose_objects
+
+    models, checked = {}, set()
+    for job in scene_jobs(config):
+        if (job.setting, job.index) in checked:  # every detector sees the same scene
+            continue
+        checked.add((job.setting, job.index))
+        scenario = scenario_for(config, job)
+        chosen = []
+        for o in choose_objects(scenario.objects, scenario.seed):
+            key = (o.name, o.mesh_file)
+            if key not in models:
+                models[key] = o.load()
+            chosen.append(models[key])
+        try:
+            clutter_region(scenario, chosen)
+        except ClutterError as e:
+            raise TrialsConfigError(f"scene {job.setting} {job.index} ({job.n_objects} objects): {e}") from e
 
 
 def _run_locked(config, out: Path, workers, resume, ray_address, show_progress, overwrite, retry_errors,
