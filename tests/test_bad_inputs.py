@@ -439,7 +439,7 @@ TRIALS_CLI_CASES = [
     ("station geometry", ["--config_text", "{station: {camera: {mount: {position: [0.9, 0, -0.2]}}}}"],
      "above the table"),
     ("retry_errors without resume", ["--retry_errors"], "resume"),
-    ("more objects than the table holds", ["--split", "seen", "--objects", "30", "30", "--scenes", "1",
+    ("more objects than the table holds", ["--split", "ycb", "--objects", "22", "22", "--scenes", "1",
                                            "--settings", "cluttered"], "fewer objects"),
 ]
 
