@@ -29,6 +29,7 @@ $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e ".[dev,train]"
+	$(PY) -m flexlog.prepare
 	@touch $(STAMP)
 
 # The main job, short: one Cluttered scene of 5 novel objects with the shipped FlexLoG weights.

@@ -1,7 +1,7 @@
 """Compiled CPU kernels (numba) for the hot loops: the depth image's back-projection and workspace mask, the heatmap
 guidance's per-cell peaks, the thinning of the cloud, the ball query of the regions and its row ranges, the
-farthest point sampling of the regions, the k nearest neighbours and the neighbour max-pool of the Local Grasp
-model, and the gripper-box point counts of `flexlog.gripper.check_grasps`.
+farthest point sampling of the regions, the k nearest neighbours and the neighbour max-pool and spread of the
+Local Grasp model, and the gripper-box point counts of `flexlog.gripper.check_grasps`.
 
 The optional fast backend of `flexlog.pointops` and `flexlog.gripper` (every point op keeps its plain
 torch / numpy path, and these kernels give the same results). `AVAILABLE` is False when numba cannot be imported
@@ -109,23 +109,44 @@ def nearest_first(xyz: np.ndarray, m: int, n: int, k: int) -> np.ndarray:
         return _nearest_first(x, y, z, int(m), int(n), int(k))
 
 
-@njit(cache=True, parallel=True)
-def _gather_max(g, neighbours):
-    """(K, m, C) float32: out[b, i] = max over j of g[b, neighbours[b, i, j]], for g (K, n, C) float32 and
-    neighbours (K, m, k) int64 (PointMLP's max-pool over the grouped neighbours, without the (K, m, k, C) copy)."""
+def group_pool(f: np.ndarray, g: np.ndarray, neighbours: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
+    """(g_max (K, m, C) float32, sigma (K,) float32) for f (K, n, c), g (K, n, C) float32 and neighbours (K, m, k)
+    int64: g_max[b, i] = the max over j of g[b, neighbours[b, i, j]] (PointMLP's max-pool over the grouped
+    neighbours, without the (K, m, k, C) copy), and sigma[b] = the unbiased std over all (i, j, channel) of
+    f[b, neighbours[b, i, j]] - f[b, i], plus eps (`flexlog.model._grouped_std`, here summed directly in float64)."""
+    with _LOCK:
+        return _group_pool(f, g, neighbours, np.float64(eps))
+
+
+@njit(cache=True, parallel=True, boundscheck=False)
+def _group_pool(f, g, neighbours, eps):
     K, m, k = neighbours.shape
-    C = g.shape[2]
-    out = np.empty((K, m, C), dtype=np.float32)
-    for bi in prange(K * m):
-        b, i = bi // m, bi % m
-        row = out[b, i]
-        row[:] = g[b, neighbours[b, i, 0]]
-        for j in range(1, k):
-            src = g[b, neighbours[b, i, j]]
-            for c in range(C):
-                if src[c] > row[c]:
-                    row[c] = src[c]
-    return out
+    c, C = f.shape[2], g.shape[2]
+    g_max = np.empty((K, m, C), dtype=np.float32)
+    sigma = np.empty(K, dtype=np.float32)
+    for b in prange(K):
+        # Per-channel sums: the channel loop vectorises (one running scalar would chain every addition).
+        total = np.zeros(c, dtype=np.float64)
+        squares = np.zeros(c, dtype=np.float64)
+        for i in range(m):
+            row = g_max[b, i]
+            row[:] = g[b, neighbours[b, i, 0]]
+            for j in range(1, k):
+                src = g[b, neighbours[b, i, j]]
+                for q in range(C):
+                    if src[q] > row[q]:
+                        row[q] = src[q]
+            centre = f[b, i]
+            for j in range(k):
+                other = f[b, neighbours[b, i, j]]
+                for q in range(c):
+                    d = np.float64(other[q]) - np.float64(centre[q])
+                    total[q] += d
+                    squares[q] += d * d
+        count = m * k * c
+        var = (squares.sum() - total.sum() ** 2 / count) / max(count - 1, 1)
+        sigma[b] = np.sqrt(max(var, 0.0) + 1e-12) + eps
+    return g_max, sigma
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -499,7 +520,6 @@ def _serialised(kernel):
     return call
 
 
-gather_max = _serialised(_gather_max)
 gripper_counts = _serialised(_gripper_counts)
 ball_query = _serialised(_ball_query)
 
@@ -519,7 +539,7 @@ def warm_up() -> None:
     one_index = np.zeros(1, np.int64)
     ball_query(np.zeros((1, 3), np.float32), np.zeros((1, 3)), 1.0, 1, True, 13.0, one_index, one_index + 1,
                np.zeros((1, 1), np.int64), np.zeros(1, np.int64))
-    gather_max(np.zeros((1, 4, 2), dtype=np.float32), np.zeros((1, 2, 2), dtype=np.int64))
+    group_pool(np.zeros((1, 4, 2), np.float32), np.zeros((1, 4, 2), np.float32), np.zeros((1, 2, 2), np.int64), 1e-5)
     one = np.ones(1)
     gripper_counts(np.zeros((1, 3)), np.array([0, 1], np.int64), np.ones(3, np.int64), np.zeros(3), 0.01,
                    np.eye(3)[None], np.zeros((1, 3)), one, one, one, 0.01, 0.02, 0.01, 0.04, 0.0,

@@ -10,6 +10,7 @@ model -> decode -> restriction to the target (box / mask / click guidance) -> co
 observed points with the gripper boxes -> NMS -> ranking. Knows nothing of Drake (`flexlog/system.py` adapts it).
 """
 
+import contextlib
 import dataclasses
 import time
 from collections.abc import Callable
@@ -32,6 +33,7 @@ from flexlog.inputs import check_detect_inputs
 from flexlog.model import LocalGraspModel
 from flexlog.pointops import fit_support_plane
 from flexlog.regions import RegionConfig, make_regions
+from flexlog.runtime import RUNTIMES, available_cores, check_runtime, default_runtime, heatmap_runner, log_runner
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 SHIPPED_LOG = WEIGHTS_DIR / "log.pt"
@@ -73,6 +75,12 @@ class FlexLoGConfig:
     # With one or two objects left, all K peaks can fall on the table or off the objects' graspable parts (the
     # trials' scenes that ended with 2-3 such misses in a row). Target guidance (click, box, mask) never falls back.
     fallback_uniform: bool = True
+    # The networks' runtime: "onnx" (ONNX Runtime) or "torch"; "" takes `flexlog.runtime.default_runtime()` (onnx
+    # where onnxruntime is installed, or the FLEXLOG_RUNTIME environment variable).
+    runtime: str = ""
+    # Threads for the networks (0: the cores this process may use). Processes that share the cores (the trials'
+    # workers) set their share.
+    threads: int = 0
 
     def __post_init__(self):
         if self.workspace and (len(self.workspace) != 6 or any(self.workspace[2 * i] >= self.workspace[2 * i + 1]
@@ -92,6 +100,11 @@ class FlexLoGConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or not low < value <= high:
                 raise ValueError(f"FlexLoGConfig.{name} must be in ({low:g}, {high:g}], got {value!r}")
+        if self.runtime not in ("", *RUNTIMES):
+            raise ValueError(f"FlexLoGConfig.runtime must be one of {['', *RUNTIMES]} ('' = the default), got "
+                             f"{self.runtime!r}")
+        if isinstance(self.threads, bool) or not isinstance(self.threads, int) or self.threads < 0:
+            raise ValueError(f"FlexLoGConfig.threads must be an integer >= 0 (0 = every core), got {self.threads!r}")
         if not all(isinstance(v, int | float) and np.isfinite(v) for v in self.workspace):
             raise ValueError(f"FlexLoGConfig.workspace must hold finite numbers, got {self.workspace}")
 
@@ -115,6 +128,29 @@ class FlexLoG:
         self.config = config or FlexLoGConfig()
         self.config.__post_init__()  # a config changed after construction is checked here
         self.gripper = gripper or GripperModel()
+        self._runners_for: tuple | None = None  # built on the first detection (`runners`)
+        self.persist_exports = False  # cache the ONNX exports on disk (from_checkpoint: weights in a file)
+
+    def runners(self) -> tuple:
+        """(the Local Grasp model's runner, the heatmap model select_centres calls) under the config's runtime and
+        threads (`flexlog.runtime`); rebuilt when those change."""
+        cfg = self.config
+        runtime = check_runtime(cfg.runtime) if cfg.runtime else default_runtime()
+        threads = cfg.threads or available_cores()
+        key = (runtime, threads, id(self.model), id(self.heatmap_model))
+        if self._runners_for != key:
+            persist = self.persist_exports
+            self._runners = (log_runner(self.model, runtime, threads, persist),
+                             heatmap_runner(self.heatmap_model, runtime, threads, persist)
+                             if self.heatmap_model is not None else None)
+            self._runners_for = key
+        return self._runners
+
+    @property
+    def runtime(self) -> str:
+        """The runtime the networks run in: "onnx" or "torch"."""
+        self.runners()
+        return self._runners_for[0]
 
     @staticmethod
     def pretrained(config: FlexLoGConfig | None = None, heatmap: bool = True) -> "FlexLoG":
@@ -127,7 +163,10 @@ class FlexLoG:
                         config: FlexLoGConfig | None = None) -> "FlexLoG":
         model, _ = load_log(log_path)
         heatmap_model = load_heatmap(heatmap_path)[0] if heatmap_path is not None else None
-        return FlexLoG(model, heatmap_model, config)
+        detector = FlexLoG(model, heatmap_model, config)
+        detector.persist_exports = True
+        detector.runners()  # exported (or read from the cache) now, not in the first detection
+        return detector
 
     def detect(self, depth: np.ndarray, intrinsics: Intrinsics, guidance: GuidanceRequest | None = None,
                X_WC: np.ndarray | None = None, seed: int = 0, rgb: np.ndarray | None = None) -> Detection:
@@ -139,10 +178,24 @@ class FlexLoG:
         first (`flexlog.inputs.check_detect_inputs`): a wrong one raises an error naming it."""
         depth, intrinsics, guidance, X_WC, seed, rgb = check_detect_inputs(depth, intrinsics, guidance, X_WC, seed,
                                                                            rgb)
+        self.runners()
+        with _torch_threads(self._torch_threads(guidance)):
+            return self._detect_with_fallback(depth, intrinsics, guidance, X_WC, seed, rgb)
+
+    def _torch_threads(self, guidance: GuidanceRequest) -> int:
+        """Torch's intra-op threads during a detection. Under ONNX Runtime torch only runs small tensor ops: 1.
+        Under torch, the full uniform grid's large batches gain from every core, while a few dozen regions run
+        faster on one thread beside the compiled kernels' pool (docs/benchmarks.md, "Detection speed")."""
+        if self.runtime == "onnx" or not isinstance(guidance, Uniform):
+            return 1
+        return self.config.threads or available_cores()
+
+    def _detect_with_fallback(self, depth, intrinsics, guidance, X_WC, seed, rgb) -> Detection:
         detection = self._detect(depth, intrinsics, guidance, X_WC, seed, rgb)
         if len(detection.grasps) == 0 and isinstance(guidance, Heatmap) and self.config.fallback_uniform:
             first = detection
-            detection = self._detect(depth, intrinsics, Uniform(), X_WC, seed, rgb)
+            with _torch_threads(self._torch_threads(Uniform())):
+                detection = self._detect(depth, intrinsics, Uniform(), X_WC, seed, rgb)
             detection.fallback_from = first.reason or "no grasp"
             detection.guidance_heatmap = first.guidance_heatmap
             detection.timings["heatmap_pass"] = first.timings.get("total", 0.0)
@@ -182,7 +235,8 @@ class FlexLoG:
         if cfg.workspace and X_WC is not None and isinstance(guidance, MASKABLE):  # the budget goes inside it
             allowed = valid_depth_mask(depth)  # depth_to_points lists these pixels in row-major order
             allowed[allowed] = _in_workspace(points_C, X_WC, cfg.workspace)  # a mask write, not a scatter
-        centres = select_centres(guidance, depth, intrinsics, heatmap_model=self.heatmap_model,
+        log_model, heatmap_model = self.runners()
+        centres = select_centres(guidance, depth, intrinsics, heatmap_model=heatmap_model,
                                  max_centres=max_centres, seed=seed, rgb=rgb, allowed=allowed, plane=plane)
         if cfg.workspace and X_WC is not None and len(centres.points_C):
             inside = np.flatnonzero(_in_workspace(centres.points_C, X_WC, cfg.workspace))
@@ -208,7 +262,7 @@ class FlexLoG:
         with torch.inference_mode():
             points_L = torch.from_numpy(np.ascontiguousarray(regions.points_L[kept], dtype=np.float32))
             for i in range(0, len(kept), cfg.batch_size):
-                outputs.append(self.model(points_L[i:i + cfg.batch_size]))
+                outputs.append(log_model(points_L[i:i + cfg.batch_size]))
         output = type(outputs[0])(*[torch.cat([getattr(o, f) for o in outputs]) for f in outputs[0]._fields])
         lap("network")
         if not all(bool(torch.isfinite(getattr(output, f)).all()) for f in output._fields):
@@ -292,6 +346,19 @@ class FlexLoG:
 
         kept = nms_checked(grasps, cfg.nms_distance, np.deg2rad(cfg.nms_angle_deg), cfg.max_grasps, keep)
         return kept, seconds
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int):
+    """Torch's intra-op threads set to n inside the block, then back to the caller's setting."""
+    before = torch.get_num_threads()
+    if n != before:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != before:
+            torch.set_num_threads(before)
 
 
 def _stride_mask(pixels: np.ndarray, s: int) -> np.ndarray:

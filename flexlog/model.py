@@ -206,17 +206,21 @@ def squared_distances(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 def _grouped_std(f: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
     """(K,) std over all (m, k, c) entries of the grouped differences f_j - f_centre (PointMLP's normaliser, unbiased
     like torch.std), plus a small epsilon, without materialising the (K, m, k, c) tensor: the squared differences come
-    from |f_j|^2 + |f_c|^2 - 2 <f_c, f_j>, the inner products from one (K, m, n) batched matrix product.
+    from |f_j|^2 + |f_c|^2 - 2 <f_c, f_j>, and the inner products summed over a centre's neighbours are
+    <f_c, sum_j f_j>, so one gather-sum of the neighbours' features serves them all.
     f: (K, n, c); neighbours: (K, m, k) indices into n of the neighbours of centres 0..m-1."""
     K, m, k = neighbours.shape
+    n, c = f.shape[1], f.shape[2]
     f_centre = f[:, :m]
     squares = (f * f).sum(dim=-1)  # (K, n)
     totals = f.sum(dim=-1)  # (K, n)
     flat = neighbours.reshape(K, m * k)
-    edge_dot = torch.bmm(f_centre, f.transpose(1, 2)).gather(2, neighbours)  # (K, m, k)
-    sum_sq = squares.gather(1, flat).sum(1) - 2.0 * edge_dot.sum(dim=(1, 2)) + k * squares[:, :m].sum(1)
+    rows = (flat + (torch.arange(K, device=f.device) * n).view(K, 1)).reshape(-1)
+    neighbour_sum = f.reshape(K * n, c).index_select(0, rows).view(K, m, k, c).sum(dim=2)  # (K, m, c)
+    edge_dot = (f_centre * neighbour_sum).sum(dim=(1, 2))
+    sum_sq = squares.gather(1, flat).sum(1) - 2.0 * edge_dot + k * squares[:, :m].sum(1)
     sum_d = totals.gather(1, flat).sum(1) - k * totals[:, :m].sum(1)
-    count = m * k * f.shape[-1]
+    count = m * k * c
     var = (sum_sq - sum_d * sum_d / count) / max(count - 1, 1)
     return torch.sqrt(var.clamp_min(0.0) + 1e-12) + _STD_EPS
 
@@ -238,25 +242,45 @@ class _GroupStage(nn.Module):
     def forward(self, features: torch.Tensor, xyz: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
         """features: (K, n, C_in), xyz: (K, n, 3) of the previous stage's points; neighbours: (K, m, k) long indices
         into n of the k nearest points of each centre (the centres are points 0..m-1). Returns (K, m, C_out)."""
-        K, n, _ = features.shape
-        _, m, k = neighbours.shape
-        f = torch.cat([features, xyz], dim=-1)  # (K, n, c)
-        f_centre = f[:, :m]
-        sigma = _grouped_std(f, neighbours).view(K, 1, 1)
-        g = self.neighbour(f * self.alpha)  # (K, n, C_out)
-        c_out = g.shape[-1]
-        if not g.requires_grad and g.device.type == "cpu" and g.dtype == torch.float32 and compiled.enabled():
-            # The compiled max-pool (inference only: it has no backward) skips the (K, n, k, C) gather below
-            # (docs/benchmarks.md, "Detection speed").
-            g_max = torch.from_numpy(compiled.gather_max(np.ascontiguousarray(g.numpy()), neighbours.numpy()))
-        else:
-            flat = (neighbours + (torch.arange(K, device=f.device) * n).view(K, 1, 1)).reshape(-1)
-            g_max = g.reshape(K * n, c_out).index_select(0, flat).view(K, m, k, c_out).amax(dim=2)
-        y = (g_max - g[:, :m]) / sigma + self.neighbour(self.beta) + self.centre(f_centre)
+        f, g, g_centre, rest = self.prepare(features, xyz, neighbours.shape[1])
+        g_max, sigma = group_pool(f, g, neighbours)
+        return self.finish(g_max, g_centre, sigma, rest)
+
+    def prepare(self, features: torch.Tensor, xyz: torch.Tensor, m: int) -> tuple[torch.Tensor, ...]:
+        """The dense layers before the grouping: f = [features, xyz] (K, n, c), whose grouped spread normalises;
+        g = W (alpha f) (K, n, C_out), pooled over each centre's neighbours; g_centre = g[:, :m]; rest = W beta +
+        centre(f_centre) (K, m, C_out). `forward` = prepare, `group_pool`, `finish`; `flexlog.runtime` runs the
+        dense parts in ONNX Runtime and the pool in the compiled kernel."""
+        f = torch.cat([features, xyz], dim=-1)
+        g = self.neighbour(f * self.alpha)
+        return f, g, g[:, :m], self.neighbour(self.beta) + self.centre(f[:, :m])
+
+    def finish(self, g_max: torch.Tensor, g_centre: torch.Tensor, sigma: torch.Tensor,
+               rest: torch.Tensor) -> torch.Tensor:
+        """The dense layers after the grouping: the normalised max-pool, batch norm, ReLU, residual blocks.
+        sigma: (K,) the grouped spread (`group_pool`)."""
+        K, m, c_out = g_max.shape
+        y = (g_max - g_centre) / sigma.view(K, 1, 1) + rest
         y = torch.relu(self.norm(y.reshape(K * m, c_out))).view(K, m, c_out)
         for block in self.blocks:
             y = block(y)
         return y
+
+
+def group_pool(f: torch.Tensor, g: torch.Tensor, neighbours: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(g_max (K, m, C): the max of g over each centre's neighbours, sigma (K,): `_grouped_std` of f) for
+    f (K, n, c), g (K, n, C) and neighbours (K, m, k). On the CPU at inference one compiled pass over the
+    neighbours does both, without the (K, m, k, C) gather of the plain path (docs/benchmarks.md, "Detection
+    speed")."""
+    if _compiled_here(g):
+        g_max, sigma = compiled.group_pool(np.ascontiguousarray(f.numpy()), np.ascontiguousarray(g.numpy()),
+                                           np.ascontiguousarray(neighbours.numpy()), _STD_EPS)
+        return torch.from_numpy(g_max), torch.from_numpy(sigma)
+    K, n, c_out = g.shape
+    _, m, k = neighbours.shape
+    flat = (neighbours + (torch.arange(K, device=g.device) * n).view(K, 1, 1)).reshape(-1)
+    g_max = g.reshape(K * n, c_out).index_select(0, flat).view(K, m, k, c_out).amax(dim=2)
+    return g_max, _grouped_std(f, neighbours)
 
 
 class PointMLPEncoder(nn.Module):
@@ -272,26 +296,43 @@ class PointMLPEncoder(nn.Module):
                                     for s in range(len(self.stage_points)))
         self.out_dim = 2 * channels[-1]  # 16 * width with three stages
 
-    def forward(self, points: torch.Tensor) -> torch.Tensor:
+    def neighbours(self, points: torch.Tensor) -> list[torch.Tensor]:
+        """Each stage's (K, m_s, k) long indices of the k nearest of its centres 0..m_s-1 among the previous
+        stage's points 0..m_{s-1}-1 (m_{-1} = N). They depend on the coordinates only, so a runtime that runs the
+        layers elsewhere (`flexlog.runtime`) computes them here and passes them in."""
+        xyz = points * COORD_SCALE
+        previous = [xyz.shape[1], *self.stage_points[:-1]]
+        if _compiled_here(xyz):  # the compiled kernel: no (K, m_0, N) distance matrix
+            coords = xyz.detach().numpy()
+            return [torch.from_numpy(compiled.nearest_first(coords, m, n, self.k))
+                    for m, n in zip(self.stage_points, previous, strict=True)]
+        distances = squared_distances(xyz[:, :self.stage_points[0]], xyz)  # (K, m_0, N): one matrix for all stages
+        return [distances[:, :m, :n].topk(self.k, dim=-1, largest=False, sorted=False).indices
+                for m, n in zip(self.stage_points, previous, strict=True)]
+
+    def forward(self, points: torch.Tensor, neighbours: list[torch.Tensor] | None = None) -> torch.Tensor:
+        """neighbours: `self.neighbours(points)`, when the caller has them already."""
+        if neighbours is None:
+            neighbours = self.neighbours(points)
         xyz = points * COORD_SCALE
         features = self.embed(xyz)
-        # Stage s groups centres 0..m_s-1 among points 0..m_{s-1}-1. On CPU the compiled kernel finds the
-        # neighbours from the coordinates (no (K, m_0, N) matrix); the plain path takes them from one distance
-        # matrix for all stages.
-        fused = xyz.device.type == "cpu" and xyz.dtype == torch.float32 and compiled.enabled()
-        if fused:
-            coords = xyz.detach().numpy()
-        else:
-            distances = squared_distances(xyz[:, :self.stage_points[0]], xyz)  # (K, m_0, N)
         n = xyz.shape[1]
-        for m, stage in zip(self.stage_points, self.stages, strict=True):
-            if fused:
-                neighbours = torch.from_numpy(compiled.nearest_first(coords, m, n, self.k))
-            else:
-                neighbours = distances[:, :m, :n].topk(self.k, dim=-1, largest=False, sorted=False).indices
-            features = stage(features, xyz[:, :n], neighbours)
+        for m, stage, nb in zip(self.stage_points, self.stages, neighbours, strict=True):
+            features = stage(features, xyz[:, :n], nb)
             n = m
+        return self.pool(features)
+
+    @staticmethod
+    def pool(features: torch.Tensor) -> torch.Tensor:
+        """The region feature: max and mean over the last stage's points."""
         return torch.cat([features.amax(dim=1), features.mean(dim=1)], dim=-1)
+
+
+def _compiled_here(x: torch.Tensor) -> bool:
+    """Whether the compiled kernels take this tensor: float32 on the CPU, without autograd, and not while torch
+    traces the model for export (the exported graph holds the plain ops)."""
+    return (compiled.enabled() and x.device.type == "cpu" and x.dtype == torch.float32 and not x.requires_grad
+            and not torch.jit.is_tracing())
 
 
 class PointNetEncoder(nn.Module):
@@ -344,13 +385,19 @@ class LocalGraspModel(nn.Module):
         if not points_L.is_floating_point():
             raise ValueError(f"LocalGraspModel: points_L must be floating point, got {points_L.dtype}")
 
-    def forward(self, points_L: torch.Tensor, theta_bin: torch.Tensor | None = None) -> LoGOutput:
+    def forward(self, points_L: torch.Tensor, theta_bin: torch.Tensor | None = None,
+                neighbours: list[torch.Tensor] | None = None) -> LoGOutput:
         """points_L: (K, n_points, 3) float32, frame L, metres, FPS-ordered.
         theta_bin: optional (K,) long bins to condition the anchor/offset heads on (teacher forcing); entries < 0
-        (regions without a label) fall back to the predicted argmax, as does theta_bin=None."""
+        (regions without a label) fall back to the predicted argmax, as does theta_bin=None.
+        neighbours: the PointMLP encoder's `neighbours(points_L)`, when the caller has them already."""
         self._check_points(points_L)
+        feature = self.encoder(points_L) if neighbours is None else self.encoder(points_L, neighbours)
+        return self.heads(feature, theta_bin)
+
+    def heads(self, feature: torch.Tensor, theta_bin: torch.Tensor | None = None) -> LoGOutput:
+        """The grasp heads on the region features (K, encoder.out_dim); theta_bin as in `forward`."""
         bins = self.config.theta_bins
-        feature = self.encoder(points_L)
         K = feature.shape[0]
         width_log = self.width_head(feature)
         theta_out = self.theta_head(feature)

@@ -148,13 +148,16 @@ def test_depth_to_points_matches_the_plain_path(plain):
 
 
 @needs_numba
-def test_gather_max_is_the_max_over_the_gathered_rows():
+def test_group_pool_is_the_max_over_the_gathered_rows_and_the_spread_of_the_differences():
     rng = np.random.default_rng(1)
+    f = rng.normal(size=(2, 30, 5)).astype(np.float32)
     g = rng.normal(size=(2, 30, 8)).astype(np.float32)
     nb = rng.integers(0, 30, (2, 6, 4))
-    out = compiled.gather_max(g, nb)
-    expected = np.stack([g[b][nb[b]].max(axis=1) for b in range(2)])
-    np.testing.assert_array_equal(out, expected)
+    g_max, sigma = compiled.group_pool(f, g, nb, 1e-5)
+    np.testing.assert_array_equal(g_max, np.stack([g[b][nb[b]].max(axis=1) for b in range(2)]))
+    spread = [(f[b][nb[b]] - f[b, :6, None]).reshape(-1).std(ddof=1) + 1e-5 for b in range(2)]
+    np.testing.assert_allclose(sigma, spread, rtol=1e-6)
+    assert g_max.dtype == sigma.dtype == np.float32
 
 
 @needs_numba
