@@ -66,6 +66,10 @@ class FlexLoGConfig:
     support_plane: bool = True
     plane_threshold: float = 0.006  # m: RANSAC inlier distance; points this close to the plane are "table"
     min_between: int = 10  # observed off-plane points between the fingers, at collision_stride spacing
+    # Regions with fewer of their points off the support plane are not run through the network: a ball of table
+    # holds nothing to grasp (its grasps would fail the content check above), and on the full uniform grid most
+    # regions are such balls. 0: run every region.
+    min_off_plane: int = 8
     # Workspace box [x_min, x_max, y_min, y_max, z_min, z_max] (m) in the world frame (used only when detect gets
     # X_WC): heatmap peaks and box / mask centres are chosen among the pixels inside it, region centres and grasp
     # centres outside it are dropped, so fixtures (the robot, a bin and what lies in it) are never grasp
@@ -89,7 +93,8 @@ class FlexLoGConfig:
                              f"min < max, got {self.workspace}")
         if not 0.0 < self.max_approach_deg <= 180.0:
             raise ValueError(f"FlexLoGConfig.max_approach_deg must be in (0, 180], got {self.max_approach_deg}")
-        for name in ("max_regions", "batch_size", "max_grasps", "max_candidates", "collision_stride", "check_block"):
+        for name in ("max_regions", "batch_size", "max_grasps", "max_candidates", "collision_stride", "check_block",
+                     "min_off_plane"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"FlexLoGConfig.{name} must be an integer >= 1, got {value!r}")
@@ -250,12 +255,15 @@ class FlexLoG:
         if len(centres.points_C) == 0:
             timings["total"] = time.perf_counter() - start
             return result
-        regions = make_regions(points_C, centres, cfg.region)
+        regions = make_regions(points_C, centres, cfg.region, plane=plane, min_off_plane=cfg.min_off_plane,
+                               plane_threshold=cfg.plane_threshold)
         kept = np.nonzero(regions.keep)[0]
         result.n_regions = len(kept)
         lap("regions")
         if len(kept) == 0:
-            result.reason = "no region has enough points"
+            on_table = plane is not None and cfg.min_off_plane and not regions.counts.any()
+            result.reason = "every region lies on the support plane (the table): nothing there to grasp" \
+                if on_table else "no region has enough points"
             timings["total"] = time.perf_counter() - start
             return result
         outputs = []

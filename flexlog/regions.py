@@ -27,6 +27,8 @@ Region construction (`make_regions`)
    prefixes).
 4. A region with fewer than `n_points` candidates lists all of them in FPS order and then repeats that order
    cyclically (point j = point j mod count); a region with no point is all zeros. `keep = counts > min_points`.
+5. Optionally (a support plane given), a ball with too few points off that plane skips steps 2-4: a ball of
+   table holds nothing to grasp.
 """
 
 from dataclasses import dataclass, replace
@@ -133,10 +135,13 @@ def to_camera(points_L: np.ndarray, centre: np.ndarray, R_CL: np.ndarray) -> np.
 
 
 def make_regions(points_C: np.ndarray, centres, config: RegionConfig | None = None, *, radius: float | None = None,
-                 n_points: int | None = None, min_points: int | None = None) -> Regions:
+                 n_points: int | None = None, min_points: int | None = None, plane=None, min_off_plane: int = 0,
+                 plane_threshold: float = 0.006) -> Regions:
     """Regions around `centres` (a `guidance.Centres`, or an (K, 3) array of camera-frame centres) cut from the
     cloud points_C: (M, 3) camera frame, metres. `config` (default RegionConfig()) says how; radius, n_points and
-    min_points, when given, override its fields. See the module docstring for the steps."""
+    min_points, when given, override its fields. With a support plane (unit normal, point) and min_off_plane > 0,
+    a ball holding fewer than min_off_plane points farther than plane_threshold from the plane is left out before
+    FPS (keep False, counts 0, points zero): it holds only table. See the module docstring for the steps."""
     cfg = config if config is not None else RegionConfig()
     overrides = {k: v for k, v in (("radius", radius), ("n_points", n_points), ("min_points", min_points))
                  if v is not None}
@@ -155,6 +160,20 @@ def make_regions(points_C: np.ndarray, centres, config: RegionConfig | None = No
         points = points[voxel_downsample(points, cfg.voxel)]
     if cfg.cloud_points is not None and len(points) > cfg.cloud_points:
         points = thin(points, cfg.cloud_points)
+    if plane is not None and min_off_plane > 0:
+        # One cheap ball query among the off-plane points only (a fraction of a table scene's cloud), then the
+        # full query and FPS for the balls that hold enough of them.
+        normal, point = (np.asarray(a, dtype=np.float64) for a in plane)
+        off = np.abs(points @ normal.astype(np.float32) - np.float32(point @ normal)) > plane_threshold
+        off_counts = ball_query(torch.from_numpy(np.ascontiguousarray(points[off])), torch.from_numpy(centres_C),
+                                cfg.radius, min_off_plane)[1].numpy() if off.any() else np.zeros(K, np.int64)
+        some = np.flatnonzero(off_counts >= min_off_plane)
+        if len(some) < K:
+            inner = make_regions(points, centres_C[some], replace(cfg, voxel=None, cloud_points=None))
+            out = Regions(np.zeros((K, n, 3), np.float32), centres_C, R_CL, np.zeros(K, np.int64),
+                          np.zeros(K, bool), np.arange(K, dtype=np.int64))
+            out.points_L[some], out.counts[some], out.keep[some] = inner.points_L, inner.counts, inner.keep
+            return out
     idx, counts = ball_query(torch.from_numpy(np.ascontiguousarray(points)), torch.from_numpy(centres_C),
                              cfg.radius, cfg.max_candidates, overflow="random")
     idx, counts = idx.numpy(), counts.numpy()

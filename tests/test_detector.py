@@ -209,11 +209,13 @@ def test_heatmap_guidance_without_a_grasp_falls_back_to_the_uniform_grid():
     only_heatmap = FlexLoG(shipped.model, lambda depth, intr: table, FlexLoGConfig(fallback_uniform=False))
     first = only_heatmap.detect(view.depth, intrinsics, Heatmap(k=8))
     assert len(first.grasps) == 0
-    assert first.reason.startswith("every predicted grasp collides") and not first.fallback_from
+    # Balls of bare table: left out before the network.
+    assert first.reason.startswith("every region lies on the support plane") and not first.fallback_from
+    assert first.n_regions == 0
     det = FlexLoG(shipped.model, lambda depth, intr: table)
     detection = det.detect(view.depth, intrinsics, Heatmap(k=8))
     grasps = detection.grasps
-    assert len(grasps) > 0 and detection.fallback_from.startswith("every predicted grasp collides")
+    assert len(grasps) > 0 and detection.fallback_from.startswith("every region lies on the support plane")
     assert detection.n_regions > 100  # the uniform grid's regions
     assert detection.timings["total"] > detection.timings["heatmap_pass"] > 0
     uniform = FlexLoG(shipped.model).detect(view.depth, intrinsics, Uniform()).grasps

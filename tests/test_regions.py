@@ -121,3 +121,28 @@ def test_make_regions_edge_cases_and_config_validation():
         RegionConfig(n_points=512, max_candidates=100)
     with pytest.raises(ValueError, match=r"\(M, 3\)"):
         make_regions(np.zeros((10, 2)), np.array([[0.0, 0.0, 1.0]]))
+
+
+def test_balls_of_bare_table_are_left_out_and_the_others_are_unchanged():
+    from flexlog.guidance import Uniform
+    from flexlog.pointops import fit_support_plane
+
+    depth = _scene()
+    points, _ = depth_to_points(depth, INTR)
+    centres = select_centres(Uniform(grid_px=24), depth, INTR)
+    plane = fit_support_plane(points[::16], 0.006, rng=np.random.default_rng(0))
+    assert plane is not None
+    every = make_regions(points, centres)
+    some = make_regions(points, centres, plane=plane, min_off_plane=8)
+    left_out = every.keep & ~some.keep
+    assert every.keep.all() and 0.5 * len(centres) < left_out.sum() < len(centres)  # most of the grid is table
+    # The balls left out hold no point of the boxes (the boxes stand 8 and 12 cm above the plane).
+    normal, point = plane
+    for k in np.flatnonzero(left_out)[::25]:
+        near = points[np.linalg.norm(points - centres.points_C[k], axis=1) <= 0.06]
+        assert np.sum(np.abs((near - point) @ normal) > 0.006) < 8
+    assert not some.points_L[left_out].any() and not some.counts[left_out].any()
+    # The balls kept are cut exactly as without the plane.
+    np.testing.assert_array_equal(some.points_L[some.keep], every.points_L[some.keep])
+    np.testing.assert_array_equal(some.counts[some.keep], every.counts[some.keep])
+    assert some.keep.sum() > 20
