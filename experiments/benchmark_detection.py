@@ -57,6 +57,10 @@ class DetectorEntry:
 
 
 DETECTORS = ("uniform", "heatmap", "antipodal")
+REFERENCE = "[torch, all regions]"  # --reference: the networks in torch eager, every region through them
+# (a, b): the paired differences the report gives, scene by scene, where both ran.
+PAIRS = [("FlexLoG-heatmap", "antipodal"), ("FlexLoG-heatmap", f"FlexLoG-heatmap {REFERENCE}"),
+         ("FlexLoG-uniform", f"FlexLoG-uniform {REFERENCE}")]
 
 
 def file_digest(path: Path) -> str:
@@ -85,10 +89,12 @@ def detector_configs(detectors: list[DetectorEntry]) -> dict[str, dict]:
 def make_detectors(log_checkpoint: Path | None, heatmap_checkpoint: Path | None, k_regions: int,
                    workspace: list[float] | None = None, detectors: tuple[str, ...] = DETECTORS,
                    variants: list[tuple[str, Path]] | None = None,
-                   decode_depths: list[float] | None = None) -> tuple[list[DetectorEntry], str]:
+                   decode_depths: list[float] | None = None,
+                   reference: bool = False) -> tuple[list[DetectorEntry], str]:
     """The detectors to compare: FlexLoG with uniform and heatmap guidance and the antipodal baseline (those named
     in `detectors`), plus FlexLoG-heatmap with each (label, LoG checkpoint) of `variants` (a model ablation; they
-    share the heatmap network) and with each of `decode_depths` (m) as its decode depth."""
+    share the heatmap network) and with each of `decode_depths` (m) as its decode depth. With `reference`, each
+    FlexLoG guidance also runs as REFERENCE: the torch runtime on every region (no table-ball cut)."""
     log = log_checkpoint if log_checkpoint is not None else SHIPPED_LOG
     heatmap = heatmap_checkpoint if heatmap_checkpoint is not None else SHIPPED_HEATMAP
     flexlog = FlexLoG.from_checkpoint(log, heatmap)
@@ -103,6 +109,15 @@ def make_detectors(log_checkpoint: Path | None, heatmap_checkpoint: Path | None,
     if "heatmap" in detectors and flexlog.heatmap_model is not None:
         entries.append(DetectorEntry("FlexLoG-heatmap", flexlog.detect, Heatmap(k=k_regions),
                                      toap="uniform" not in detectors, torch_threads=few, config=flexlog.config))
+    if reference:
+        config = dataclasses.replace(flexlog.config, runtime="torch", min_off_plane=0)
+        plain = FlexLoG(flexlog.model, flexlog.heatmap_model, config)
+        if "uniform" in detectors:
+            entries.append(DetectorEntry(f"FlexLoG-uniform {REFERENCE}", plain.detect, Uniform(), toap=False,
+                                         config=plain.config))
+        if "heatmap" in detectors and flexlog.heatmap_model is not None:
+            entries.append(DetectorEntry(f"FlexLoG-heatmap {REFERENCE}", plain.detect, Heatmap(k=k_regions),
+                                         toap=False, config=plain.config))
     for label, path in variants or []:
         variant = FlexLoG.from_checkpoint(path, heatmap, dataclasses.replace(flexlog.config))
         entries.append(DetectorEntry(f"FlexLoG-heatmap [{label}]", variant.detect, Heatmap(k=k_regions),
@@ -272,16 +287,17 @@ def summarize_records(records: list[dict], names: list[str], splits: list[str]) 
                              for k in stage_names},
                 "errors": errors})
     paired = []
-    for split in splits:
-        diffs = []
-        for r in records:
-            d = r.get("detectors", {})
-            a, b = d.get("FlexLoG-heatmap", {}), d.get("antipodal", {})
-            if r["split"] == split and "ap" in a and "ap" in b:
-                diffs.append(100 * (a["ap"] - b["ap"]))
-        if diffs:
-            paired.append({"split": split, "scenes": len(diffs), "difference": _mean(diffs),
-                           "ci95": _half_width(diffs)})
+    for first, second in PAIRS:
+        for split in splits:
+            diffs = []
+            for r in records:
+                d = r.get("detectors", {})
+                a, b = d.get(first, {}), d.get(second, {})
+                if r["split"] == split and "ap" in a and "ap" in b:
+                    diffs.append(100 * (a["ap"] - b["ap"]))
+            if diffs:
+                paired.append({"a": first, "b": second, "split": split, "scenes": len(diffs),
+                               "difference": _mean(diffs), "ci95": _half_width(diffs)})
     return rows, paired
 
 
@@ -292,10 +308,10 @@ def _fmt(value: float | None, digits: int = 1) -> str:
 def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: int, log_checkpoint: Path | None,
         heatmap_checkpoint: Path | None, k_regions: int, detectors: tuple[str, ...] = DETECTORS,
         variants: list[tuple[str, Path]] | None = None, decode_depths: list[float] | None = None,
-        resume: bool = False, overwrite: bool = False) -> dict:
+        resume: bool = False, overwrite: bool = False, reference: bool = False) -> dict:
     workspace = station_workspace(load_scenario("demo"))
     detectors, weights = make_detectors(log_checkpoint, heatmap_checkpoint, k_regions, workspace, detectors, variants,
-                                        decode_depths)
+                                        decode_depths, reference)
     if not detectors:
         raise ValueError("no detector to run: name at least one of --detectors, --ablation or --decode_depths")
     sentences = [check_held_out(path, range(seed_offset, seed_offset + scenes))
@@ -324,7 +340,7 @@ def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: in
     rows, paired = summarize_records(records, names, splits)
     report = {"weights": weights, "held_out": held_out, "scenes_per_split": scenes, "objects_per_scene": objects,
               "seeds": [seed_offset, seed_offset + scenes - 1], "k_regions": k_regions, "rows": rows,
-              "paired_heatmap_minus_baseline": paired}
+              "paired": paired}
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     lines = ["# Detection benchmark", "", f"FlexLoG with {weights}; {scenes} held-out cluttered scenes per split, "
              f"{objects} objects each, seeds {seed_offset}..{seed_offset + scenes - 1}; K = {k_regions}; "
@@ -336,11 +352,13 @@ def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: in
         lines.append(f"| {r['detector']} | {r['split']} | {_fmt(r['AP'])}{ci} | {_fmt(r['AP0.8'])} | "
                      f"{_fmt(r['AP0.4'])} | {_fmt(r['physical_AP'])} | {_fmt(r['TOAP'])} | "
                      f"{_fmt(r['detections_per_s'], 2)} | {r['grasps_per_scene']:.0f} | {len(r['errors'])} |")
-    if paired:
-        lines += ["", "FlexLoG-heatmap minus antipodal, GraspNet AP scene by scene (points, 95 % interval):", ""]
-        lines += [f"- {p['split']}: {p['difference']:+.1f}"
-                  + (f" +- {p['ci95']:.1f}" if p["ci95"] is not None else "") + f" ({p['scenes']} scenes)"
-                  for p in paired]
+    for first, second in PAIRS:
+        these = [p for p in paired if (p["a"], p["b"]) == (first, second)]
+        if these:
+            lines += ["", f"{first} minus {second}, GraspNet AP scene by scene (points, 95 % interval):", ""]
+            lines += [f"- {p['split']}: {p['difference']:+.2f}"
+                      + (f" +- {p['ci95']:.2f}" if p["ci95"] is not None else "") + f" ({p['scenes']} scenes)"
+                      for p in these]
     lines += ["", "Median per-stage time (ms):", ""]
     for r in rows:
         stages = ", ".join(f"{k} {v:.1f}" for k, v in r["stage_ms"].items())
@@ -367,6 +385,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="also FlexLoG-heatmap with these LoG checkpoints (the model ablation)")
     parser.add_argument("--decode_depths", nargs="+", type=float, default=[], metavar="METRES",
                         help="also FlexLoG-heatmap with each of these decode depths (m), e.g. 0.01 0.02")
+    parser.add_argument("--reference", action="store_true",
+                        help=f"also run each FlexLoG guidance as '{REFERENCE}': the torch runtime on every region, "
+                             "for speed and AP side by side in one run")
     parser.add_argument("--resume", action="store_true", help="go on with the scenes.jsonl of an earlier run")
     parser.add_argument("--overwrite", action="store_true", help="start again, discarding an earlier run's records")
     args = parser.parse_args(argv)
@@ -400,7 +421,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("nothing to run: --detectors is empty and there is no --ablation or --decode_depths")
     run(args.out, args.scenes, args.objects, args.splits, args.seed_offset, args.log_checkpoint,
         args.heatmap_checkpoint, args.k_regions, tuple(args.detectors), variants, args.decode_depths,
-        args.resume, args.overwrite)
+        args.resume, args.overwrite, args.reference)
     return 0
 
 

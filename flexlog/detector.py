@@ -93,13 +93,14 @@ class FlexLoGConfig:
                              f"min < max, got {self.workspace}")
         if not 0.0 < self.max_approach_deg <= 180.0:
             raise ValueError(f"FlexLoGConfig.max_approach_deg must be in (0, 180], got {self.max_approach_deg}")
-        for name in ("max_regions", "batch_size", "max_grasps", "max_candidates", "collision_stride", "check_block",
-                     "min_off_plane"):
+        for name in ("max_regions", "batch_size", "max_grasps", "max_candidates", "collision_stride", "check_block"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"FlexLoGConfig.{name} must be an integer >= 1, got {value!r}")
-        if isinstance(self.min_between, bool) or not isinstance(self.min_between, int) or self.min_between < 0:
-            raise ValueError(f"FlexLoGConfig.min_between must be an integer >= 0, got {self.min_between!r}")
+        for name in ("min_between", "min_off_plane"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"FlexLoGConfig.{name} must be an integer >= 0, got {value!r}")
         for name, low, high in (("nms_distance", 0.0, 0.5), ("nms_angle_deg", 0.0, 180.0),
                                 ("plane_threshold", 0.0, 0.1)):
             value = getattr(self, name)
