@@ -33,7 +33,15 @@ from flexlog.inputs import check_detect_inputs
 from flexlog.model import LocalGraspModel
 from flexlog.pointops import fit_support_plane
 from flexlog.regions import RegionConfig, make_regions
-from flexlog.runtime import RUNTIMES, available_cores, check_runtime, default_runtime, heatmap_runner, log_runner
+from flexlog.runtime import (
+    RUNTIMES,
+    available_cores,
+    check_runtime,
+    default_runtime,
+    heatmap_runner,
+    log_runner,
+    single_threaded_blas,
+)
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 SHIPPED_LOG = WEIGHTS_DIR / "log.pt"
@@ -185,7 +193,7 @@ class FlexLoG:
         depth, intrinsics, guidance, X_WC, seed, rgb = check_detect_inputs(depth, intrinsics, guidance, X_WC, seed,
                                                                            rgb)
         self.runners()
-        with _torch_threads(self._torch_threads(guidance)):
+        with _torch_threads(self._torch_threads(guidance)), single_threaded_blas():
             return self._detect_with_fallback(depth, intrinsics, guidance, X_WC, seed, rgb)
 
     def _torch_threads(self, guidance: GuidanceRequest) -> int:

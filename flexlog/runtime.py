@@ -67,6 +67,21 @@ def check_runtime(name: str) -> str:
     return name
 
 
+_BLAS = None
+
+
+def single_threaded_blas():
+    """A context in which numpy's and scipy's BLAS run on one thread (threadpoolctl). A detection's matrix
+    products are small, and a BLAS pool's threads spin on after each one, taking the cores from the compiled
+    kernels and ONNX Runtime that run next (docs/benchmarks.md, "Detection speed")."""
+    global _BLAS
+    from threadpoolctl import ThreadpoolController
+
+    if _BLAS is None:  # found once: the libraries numpy and scipy have loaded by the first detection
+        _BLAS = ThreadpoolController()
+    return _BLAS.limit(limits=1, user_api="blas")
+
+
 def available_cores() -> int:
     """The cores this process may run on."""
     try:
