@@ -179,8 +179,25 @@ class FlexLoG:
         heatmap_model = load_heatmap(heatmap_path)[0] if heatmap_path is not None else None
         detector = FlexLoG(model, heatmap_model, config)
         detector.persist_exports = True
-        detector.runners()  # exported (or read from the cache) now, not in the first detection
+        detector.warm_up()
         return detector
+
+    def warm_up(self) -> None:
+        """Load what the first detection would otherwise wait for (the compiled kernels from their cache, the ONNX
+        sessions and their first run's allocations) with one detection on a synthetic table and box, so that the
+        first real detection runs at full speed. `from_checkpoint` calls it."""
+        compiled.warm_up()
+        self.runners()
+        intrinsics = Intrinsics(424, 240, 300.0, 300.0, 211.5, 119.5)
+        depth = np.full(intrinsics.shape, 0.8, dtype=np.float32)
+        depth[90:150, 170:250] = 0.72
+        guidance = Heatmap() if self.heatmap_model is not None else Uniform(grid_px=24)
+        saved = self.config.workspace
+        self.config.workspace = []  # the synthetic scene lies wherever the real workspace is not
+        try:
+            self.detect(depth, intrinsics, guidance)
+        finally:
+            self.config.workspace = saved
 
     def detect(self, depth: np.ndarray, intrinsics: Intrinsics, guidance: GuidanceRequest | None = None,
                X_WC: np.ndarray | None = None, seed: int = 0, rgb: np.ndarray | None = None) -> Detection:

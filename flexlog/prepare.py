@@ -25,8 +25,7 @@ def prepare() -> dict[str, float]:
     from flexlog.geometry import Intrinsics
     from flexlog.guidance import Heatmap
 
-    detector = FlexLoG.pretrained()
-    detector.runners()
+    detector = FlexLoG.pretrained()  # exports the networks on a first run, then warms up with one detection
     seconds["networks"] = time.perf_counter() - tic
     tic = time.perf_counter()
     intrinsics = Intrinsics(848, 480, 600.0, 600.0, 423.5, 239.5)

@@ -104,6 +104,8 @@ def summarize(records: list[dict], settings: list[str], detectors: list[str]) ->
                 "failure_reasons": dict(Counter(reason_kind(r["reason"]) for r in a
                                                 if r["outcome"] != "success").most_common()),
                 "median_detection_s": median("detection_s"), "median_planning_s": median("planning_s"),
+                # The records' first attempt: with one worker, the process's first detection (kernels, sessions).
+                "first_detection_s": float(a[0]["detection_s"]) if a and "detection_s" in a[0] else float("nan"),
                 "median_execution_s": median("execution_s"), "median_scene_wall_s": median("wall_s", ok),
             }
         out[det] = rows
@@ -155,7 +157,8 @@ def write_report(out: Path, config, records: list[dict], wall_s: float = float("
         contacts = total["attempts_with_robot_contacts"]
         lines += ["", f"Failures: {reasons}. Attempts in which the arm or the palm touched the table, the bin or an "
                   f"object (sampled every {config.step} s): {contacts}.", "",
-                  f"Median per attempt: detection {1e3 * total['median_detection_s']:.0f} ms, planning "
+                  f"Median per attempt: detection {1e3 * total['median_detection_s']:.0f} ms (the first "
+                  f"{1e3 * total['first_detection_s']:.0f} ms), planning "
                   f"{1e3 * total['median_planning_s']:.0f} ms, execution {total['median_execution_s']:.1f} s "
                   f"(simulated); median scene wall time {total['median_scene_wall_s']:.0f} s.", ""]
     lines += ["## Scenes", "", "| scene | seed | objects | attempts | successes | cleared | stop | files |",
