@@ -35,10 +35,10 @@ import torch
 
 from experiments.pipeline import station_workspace, torch_threads
 from flexlog.baselines.antipodal import AntipodalConfig, AntipodalDetector
-from flexlog.detector import SHIPPED_HEATMAP, SHIPPED_LOG, FlexLoG
+from flexlog.detector import SHIPPED_GRASPNESS, SHIPPED_HEATMAP, SHIPPED_LOG, FlexLoG
 from flexlog.evaluation import SceneObjects, evaluate_physical, evaluate_scene, scene_point_cloud, toap
 from flexlog.geometry import Intrinsics
-from flexlog.guidance import Heatmap, Mask, Uniform
+from flexlog.guidance import Graspness, Heatmap, Mask, Uniform
 from station.clutter import resolve_clutter, scene_for
 from station.render import RenderedView, render_scene
 from station.scenario import load_scenario
@@ -56,7 +56,7 @@ class DetectorEntry:
     config: object = None  # the detector's config, whose `workspace` follows each scene's clutter region
 
 
-DETECTORS = ("uniform", "heatmap", "antipodal")
+DETECTORS = ("uniform", "heatmap", "graspness", "antipodal")
 REFERENCE = "[torch, all regions]"  # --reference: the networks in torch eager, every region through them
 # (a, b): the paired differences the report gives, scene by scene, where both ran.
 PAIRS = [("FlexLoG-heatmap", "antipodal"), ("FlexLoG-heatmap", f"FlexLoG-heatmap {REFERENCE}"),
@@ -90,15 +90,20 @@ def make_detectors(log_checkpoint: Path | None, heatmap_checkpoint: Path | None,
                    workspace: list[float] | None = None, detectors: tuple[str, ...] = DETECTORS,
                    variants: list[tuple[str, Path]] | None = None,
                    decode_depths: list[float] | None = None,
-                   reference: bool = False) -> tuple[list[DetectorEntry], str]:
+                   reference: bool = False,
+                   graspness_checkpoint: Path | None = None) -> tuple[list[DetectorEntry], str]:
     """The detectors to compare: FlexLoG with uniform and heatmap guidance and the antipodal baseline (those named
     in `detectors`), plus FlexLoG-heatmap with each (label, LoG checkpoint) of `variants` (a model ablation; they
     share the heatmap network) and with each of `decode_depths` (m) as its decode depth. With `reference`, each
     FlexLoG guidance also runs as REFERENCE: the torch runtime on every region (no table-ball cut)."""
     log = log_checkpoint if log_checkpoint is not None else SHIPPED_LOG
     heatmap = heatmap_checkpoint if heatmap_checkpoint is not None else SHIPPED_HEATMAP
-    flexlog = FlexLoG.from_checkpoint(log, heatmap)
+    graspness = graspness_checkpoint if graspness_checkpoint is not None else \
+        (SHIPPED_GRASPNESS if SHIPPED_GRASPNESS.is_file() and "graspness" in detectors else None)
+    flexlog = FlexLoG.from_checkpoint(log, heatmap, graspness_path=graspness)
     weights = f"LoG weights {log} ({file_digest(log)}), heatmap weights {heatmap} ({file_digest(heatmap)})"
+    if graspness is not None:
+        weights += f", graspness weights {graspness} ({file_digest(graspness)})"
     flexlog.config.max_regions = k_regions
     flexlog.config.workspace = list(workspace or [])
     entries = []
@@ -118,6 +123,9 @@ def make_detectors(log_checkpoint: Path | None, heatmap_checkpoint: Path | None,
         if "heatmap" in detectors and flexlog.heatmap_model is not None:
             entries.append(DetectorEntry(f"FlexLoG-heatmap {REFERENCE}", plain.detect, Heatmap(k=k_regions),
                                          toap=False, config=plain.config))
+    if "graspness" in detectors and flexlog.graspness_model is not None:
+        entries.append(DetectorEntry("FlexLoG-graspness", flexlog.detect, Graspness(k=k_regions), toap=False,
+                                     config=flexlog.config))
     for label, path in variants or []:
         variant = FlexLoG.from_checkpoint(path, heatmap, dataclasses.replace(flexlog.config))
         entries.append(DetectorEntry(f"FlexLoG-heatmap [{label}]", variant.detect, Heatmap(k=k_regions),
@@ -308,10 +316,11 @@ def _fmt(value: float | None, digits: int = 1) -> str:
 def run(out: Path, scenes: int, objects: int, splits: list[str], seed_offset: int, log_checkpoint: Path | None,
         heatmap_checkpoint: Path | None, k_regions: int, detectors: tuple[str, ...] = DETECTORS,
         variants: list[tuple[str, Path]] | None = None, decode_depths: list[float] | None = None,
-        resume: bool = False, overwrite: bool = False, reference: bool = False) -> dict:
+        resume: bool = False, overwrite: bool = False, reference: bool = False,
+        graspness_checkpoint: Path | None = None) -> dict:
     workspace = station_workspace(load_scenario("demo"))
     detectors, weights = make_detectors(log_checkpoint, heatmap_checkpoint, k_regions, workspace, detectors, variants,
-                                        decode_depths, reference)
+                                        decode_depths, reference, graspness_checkpoint)
     if not detectors:
         raise ValueError("no detector to run: name at least one of --detectors, --ablation or --decode_depths")
     sentences = [check_held_out(path, range(seed_offset, seed_offset + scenes))
@@ -378,9 +387,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed_offset", type=int, default=1_000_000)
     parser.add_argument("--log_checkpoint", type=Path, default=None)
     parser.add_argument("--heatmap_checkpoint", type=Path, default=None)
+    parser.add_argument("--graspness_checkpoint", type=Path, default=None,
+                        help="graspness weights for FlexLoG-graspness (default: the shipped ones, where there are)")
     parser.add_argument("--k_regions", type=int, default=48)
     parser.add_argument("--detectors", nargs="*", default=list(DETECTORS), choices=DETECTORS,
-                        help="which of FlexLoG-uniform, FlexLoG-heatmap and the antipodal baseline to run")
+                        help="which of FlexLoG-uniform, -heatmap, -graspness and the antipodal baseline to run")
     parser.add_argument("--ablation", nargs="+", default=[], metavar="LABEL=LOG.pt",
                         help="also FlexLoG-heatmap with these LoG checkpoints (the model ablation)")
     parser.add_argument("--decode_depths", nargs="+", type=float, default=[], metavar="METRES",
@@ -397,7 +408,7 @@ def main(argv: list[str] | None = None) -> int:
         if not sep or not label or not path:
             parser.error(f"--ablation takes LABEL=LOG.pt, got {item!r}")
         variants.append((label, Path(path)))
-    for path in [args.log_checkpoint, args.heatmap_checkpoint] + [p for _, p in variants]:
+    for path in [args.log_checkpoint, args.heatmap_checkpoint, args.graspness_checkpoint] + [p for _, p in variants]:
         if path is not None and not path.is_file():
             parser.error(f"checkpoint not found: {path}")
     if args.resume and args.overwrite:
@@ -421,7 +432,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("nothing to run: --detectors is empty and there is no --ablation or --decode_depths")
     run(args.out, args.scenes, args.objects, args.splits, args.seed_offset, args.log_checkpoint,
         args.heatmap_checkpoint, args.k_regions, tuple(args.detectors), variants, args.decode_depths,
-        args.resume, args.overwrite, args.reference)
+        args.resume, args.overwrite, args.reference, args.graspness_checkpoint)
     return 0
 
 

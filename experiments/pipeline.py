@@ -19,9 +19,9 @@ from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import ConstantValueSource
 
 from flexlog.baselines.antipodal import AntipodalConfig, AntipodalDetector
-from flexlog.detector import SHIPPED_HEATMAP, SHIPPED_LOG, FlexLoG, FlexLoGConfig
+from flexlog.detector import SHIPPED_GRASPNESS, SHIPPED_HEATMAP, SHIPPED_LOG, FlexLoG, FlexLoGConfig
 from flexlog.geometry import Intrinsics
-from flexlog.guidance import GuidanceRequest, Heatmap, Uniform
+from flexlog.guidance import Graspness, GuidanceRequest, Heatmap, Uniform
 from flexlog.system import GraspDetectorSystem
 from planning.pick import PickAndPlaceController, PickConfig
 from station.clutter import resolve_clutter, scene_for
@@ -30,6 +30,7 @@ from station.scene import Scene
 from station.station import StationParts, make_station_with_parts
 
 DETECTORS = ("flexlog", "antipodal")
+SCENE_GUIDANCE = ("heatmap", "uniform", "graspness")
 
 
 @dataclass
@@ -40,7 +41,8 @@ class PipelineConfig:
     detector: str = "flexlog"
     log_checkpoint: str = ""  # "" = the shipped weights (flexlog/weights)
     heatmap_checkpoint: str = ""  # "" = the shipped weights
-    guidance: str = "heatmap"  # uniform | heatmap (scene-level); target guidance comes through the port
+    graspness_checkpoint: str = ""  # "" = the shipped weights, where the package has them
+    guidance: str = "heatmap"  # uniform | heatmap | graspness (scene-level); target guidance comes through the port
     # The detectors' settings; their workspace is set from the scenario (`station_workspace`).
     flexlog: FlexLoGConfig = field(default_factory=FlexLoGConfig)
     antipodal: AntipodalConfig = field(default_factory=AntipodalConfig)
@@ -50,8 +52,8 @@ class PipelineConfig:
     def __post_init__(self):
         if self.detector not in DETECTORS:
             raise ValueError(f"PipelineConfig.detector must be one of {DETECTORS}, got {self.detector!r}")
-        if self.guidance not in ("uniform", "heatmap"):
-            raise ValueError(f"PipelineConfig.guidance must be 'uniform' or 'heatmap', got {self.guidance!r}")
+        if self.guidance not in SCENE_GUIDANCE:
+            raise ValueError(f"PipelineConfig.guidance must be one of {list(SCENE_GUIDANCE)}, got {self.guidance!r}")
 
 
 @dataclass
@@ -113,15 +115,32 @@ def make_detector(config: PipelineConfig):
         return AntipodalDetector(dataclasses.replace(config.antipodal, workspace=workspace))
     log = Path(config.log_checkpoint) if config.log_checkpoint else SHIPPED_LOG
     heatmap = Path(config.heatmap_checkpoint) if config.heatmap_checkpoint else SHIPPED_HEATMAP
-    for path in (log, heatmap):
-        if not path.is_file():
+    graspness = graspness_checkpoint(config.graspness_checkpoint, config.guidance == "graspness")
+    for path in (log, heatmap, graspness):
+        if path is not None and not path.is_file():
             raise FileNotFoundError(f"checkpoint not found: {path}")
-    return FlexLoG.from_checkpoint(log, heatmap, dataclasses.replace(config.flexlog, workspace=workspace))
+    return FlexLoG.from_checkpoint(log, heatmap, dataclasses.replace(config.flexlog, workspace=workspace), graspness)
+
+
+def graspness_checkpoint(path: str, needed: bool) -> Path | None:
+    """The graspness weights: `path`, else the shipped ones where the package has them, else None; an error when
+    graspness guidance needs them and there are none."""
+    if path:
+        return Path(path)
+    if SHIPPED_GRASPNESS.is_file():
+        return SHIPPED_GRASPNESS
+    if needed:
+        raise FileNotFoundError(f"graspness guidance needs graspness weights: the package has none at "
+                                f"{SHIPPED_GRASPNESS}; train them (python -m flexlog.train --what graspness) and pass "
+                                f"the checkpoint")
+    return None
 
 
 def default_guidance(config: PipelineConfig, detector) -> GuidanceRequest:
     if config.guidance == "heatmap" and isinstance(detector, FlexLoG) and detector.heatmap_model is not None:
         return Heatmap()
+    if config.guidance == "graspness" and isinstance(detector, FlexLoG) and detector.graspness_model is not None:
+        return Graspness()
     return Uniform()
 
 

@@ -27,8 +27,8 @@ from flexlog.detection import Detection
 from flexlog.geometry import Intrinsics, check_depth, depth_to_points, project, valid_depth_mask
 from flexlog.grasp import GraspSet, nms, nms_checked
 from flexlog.gripper import GripperModel, PointChecker, collides_with_plane
-from flexlog.guidance import MASKABLE, Click, GuidanceRequest, Heatmap, Uniform, select_centres
-from flexlog.heatmap_net import HeatmapNet, load_heatmap
+from flexlog.guidance import MASKABLE, Click, Graspness, GuidanceRequest, Heatmap, Uniform, select_centres
+from flexlog.heatmap_net import GRASPNESS_KIND, HeatmapNet, load_heatmap
 from flexlog.inputs import check_detect_inputs
 from flexlog.model import LocalGraspModel
 from flexlog.pointops import fit_support_plane
@@ -46,6 +46,7 @@ from flexlog.runtime import (
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 SHIPPED_LOG = WEIGHTS_DIR / "log.pt"
 SHIPPED_HEATMAP = WEIGHTS_DIR / "heatmap.pt"
+SHIPPED_GRASPNESS = WEIGHTS_DIR / "graspness.pt"
 
 
 @dataclass
@@ -83,7 +84,7 @@ class FlexLoGConfig:
     # centres outside it are dropped, so fixtures (the robot, a bin and what lies in it) are never grasp
     # candidates. Empty: no box.
     workspace: list[float] = field(default_factory=list)
-    # When heatmap guidance ends without a grasp, detect again on the full uniform grid (about 1 s on 2 cores).
+    # When heatmap or graspness guidance ends without a grasp, detect again on the full uniform grid.
     # With one or two objects left, all K peaks can fall on the table or off the objects' graspable parts (the
     # trials' scenes that ended with 2-3 such misses in a row). Target guidance (click, box, mask) never falls back.
     fallback_uniform: bool = True
@@ -127,18 +128,25 @@ class FlexLoG:
     """The grasp detector object (plain Python; see `FlexLoGSystem` for the Drake block)."""
 
     def __init__(self, model: LocalGraspModel, heatmap_model: HeatmapNet | Callable | None = None,
-                 config: FlexLoGConfig | None = None, gripper: GripperModel | None = None):
+                 config: FlexLoGConfig | None = None, gripper: GripperModel | None = None,
+                 graspness_model: HeatmapNet | Callable | None = None):
         if not isinstance(model, LocalGraspModel):
             raise TypeError(f"FlexLoG: model must be a flexlog.model.LocalGraspModel (FlexLoG.from_checkpoint loads "
                             f"one), got {type(model).__name__}")
         if heatmap_model is not None and not callable(heatmap_model):
             raise TypeError(f"FlexLoG: heatmap_model must be a HeatmapNet, a callable (depth, intrinsics) -> (H, W) "
                             f"or None, got {type(heatmap_model).__name__}")
+        if graspness_model is not None and not callable(graspness_model):
+            raise TypeError(f"FlexLoG: graspness_model must be a HeatmapNet trained on graspness, a callable "
+                            f"(depth, intrinsics) -> (H, W) or None, got {type(graspness_model).__name__}")
         if config is not None and not isinstance(config, FlexLoGConfig):
             raise TypeError(f"FlexLoG: config must be a FlexLoGConfig, got {type(config).__name__}")
         self.model = model.eval()
-        # A HeatmapNet, or any callable (depth, intrinsics) -> (H, W) heatmap (see guidance.select_centres).
+        # A HeatmapNet, or any callable (depth, intrinsics) -> (H, W) heatmap (see guidance.select_centres); the
+        # graspness model alike.
         self.heatmap_model = heatmap_model.eval() if isinstance(heatmap_model, torch.nn.Module) else heatmap_model
+        self.graspness_model = graspness_model.eval() if isinstance(graspness_model, torch.nn.Module) \
+            else graspness_model
         self.config = config or FlexLoGConfig()
         self.config.__post_init__()  # a config changed after construction is checked here
         self.gripper = gripper or GripperModel()
@@ -146,17 +154,17 @@ class FlexLoG:
         self.persist_exports = False  # cache the ONNX exports on disk (from_checkpoint: weights in a file)
 
     def runners(self) -> tuple:
-        """(the Local Grasp model's runner, the heatmap model select_centres calls) under the config's runtime and
-        threads (`flexlog.runtime`); rebuilt when those change."""
+        """(the Local Grasp model's runner, the heatmap model and the graspness model select_centres calls) under
+        the config's runtime and threads (`flexlog.runtime`); rebuilt when those change."""
         cfg = self.config
         runtime = check_runtime(cfg.runtime) if cfg.runtime else default_runtime()
         threads = cfg.threads or available_cores()
-        key = (runtime, threads, id(self.model), id(self.heatmap_model))
+        key = (runtime, threads, id(self.model), id(self.heatmap_model), id(self.graspness_model))
         if self._runners_for != key:
             persist = self.persist_exports
             self._runners = (log_runner(self.model, runtime, threads, persist),
-                             heatmap_runner(self.heatmap_model, runtime, threads, persist)
-                             if self.heatmap_model is not None else None)
+                             *(heatmap_runner(net, runtime, threads, persist) if net is not None else None
+                               for net in (self.heatmap_model, self.graspness_model)))
             self._runners_for = key
         return self._runners
 
@@ -169,15 +177,19 @@ class FlexLoG:
     @staticmethod
     def pretrained(config: FlexLoGConfig | None = None, heatmap: bool = True) -> "FlexLoG":
         """The detector with the package's shipped weights (`SHIPPED_LOG`, and `SHIPPED_HEATMAP` unless heatmap is
-        False); flexlog/weights/README.md says how they were trained and how to reproduce them."""
-        return FlexLoG.from_checkpoint(SHIPPED_LOG, SHIPPED_HEATMAP if heatmap else None, config)
+        False, and `SHIPPED_GRASPNESS` where the package has it); flexlog/weights/README.md says how they were
+        trained and how to reproduce them."""
+        graspness = SHIPPED_GRASPNESS if SHIPPED_GRASPNESS.is_file() else None
+        return FlexLoG.from_checkpoint(SHIPPED_LOG, SHIPPED_HEATMAP if heatmap else None, config, graspness)
 
     @staticmethod
     def from_checkpoint(log_path: str | Path, heatmap_path: str | Path | None = None,
-                        config: FlexLoGConfig | None = None) -> "FlexLoG":
+                        config: FlexLoGConfig | None = None,
+                        graspness_path: str | Path | None = None) -> "FlexLoG":
         model, _ = load_log(log_path)
         heatmap_model = load_heatmap(heatmap_path)[0] if heatmap_path is not None else None
-        detector = FlexLoG(model, heatmap_model, config)
+        graspness_model = load_heatmap(graspness_path, GRASPNESS_KIND)[0] if graspness_path is not None else None
+        detector = FlexLoG(model, heatmap_model, config, graspness_model=graspness_model)
         detector.persist_exports = True
         detector.warm_up()
         return detector
@@ -204,9 +216,9 @@ class FlexLoG:
         """Ranked grasps (camera frame, or world frame when `X_WC` (4x4) is given) with the reason when there is
         none, per-stage timings and the heatmaps (`flexlog.detection.Detection`).
 
-        depth: (H, W) float32 metres; rgb: optional (H, W, 3) uint8 for an RGB-D heatmap network. Heatmap guidance
-        that finds no grasp falls back to the uniform grid (`FlexLoGConfig.fallback_uniform`). Inputs are checked
-        first (`flexlog.inputs.check_detect_inputs`): a wrong one raises an error naming it."""
+        depth: (H, W) float32 metres; rgb: optional (H, W, 3) uint8 for an RGB-D heatmap network. Heatmap and
+        graspness guidance that find no grasp fall back to the uniform grid (`FlexLoGConfig.fallback_uniform`).
+        Inputs are checked first (`flexlog.inputs.check_detect_inputs`): a wrong one raises an error naming it."""
         depth, intrinsics, guidance, X_WC, seed, rgb = check_detect_inputs(depth, intrinsics, guidance, X_WC, seed,
                                                                            rgb)
         self.runners()
@@ -223,7 +235,7 @@ class FlexLoG:
 
     def _detect_with_fallback(self, depth, intrinsics, guidance, X_WC, seed, rgb) -> Detection:
         detection = self._detect(depth, intrinsics, guidance, X_WC, seed, rgb)
-        if len(detection.grasps) == 0 and isinstance(guidance, Heatmap) and self.config.fallback_uniform:
+        if len(detection.grasps) == 0 and isinstance(guidance, Heatmap | Graspness) and self.config.fallback_uniform:
             first = detection
             with _torch_threads(self._torch_threads(Uniform())):
                 detection = self._detect(depth, intrinsics, Uniform(), X_WC, seed, rgb)
@@ -232,7 +244,8 @@ class FlexLoG:
             detection.timings["heatmap_pass"] = first.timings.get("total", 0.0)
             detection.timings["total"] += detection.timings["heatmap_pass"]
             if len(detection.grasps) == 0:
-                detection.reason = f"{detection.reason} (also on the uniform grid after heatmap guidance: " \
+                kind = type(guidance).__name__.lower()
+                detection.reason = f"{detection.reason} (also on the uniform grid after {kind} guidance: " \
                                    f"{detection.fallback_from})"
         return detection
 
@@ -266,8 +279,9 @@ class FlexLoG:
         if cfg.workspace and X_WC is not None and isinstance(guidance, MASKABLE):  # the budget goes inside it
             allowed = valid_depth_mask(depth)  # depth_to_points lists these pixels in row-major order
             allowed[allowed] = _in_workspace(points_C, X_WC, cfg.workspace)  # a mask write, not a scatter
-        log_model, heatmap_model = self.runners()
+        log_model, heatmap_model, graspness_model = self.runners()
         centres = select_centres(guidance, depth, intrinsics, heatmap_model=heatmap_model,
+                                 graspness_model=graspness_model,
                                  max_centres=max_centres, seed=seed, rgb=rgb, allowed=allowed, plane=plane)
         if cfg.workspace and X_WC is not None and len(centres.points_C):
             inside = np.flatnonzero(_in_workspace(centres.points_C, X_WC, cfg.workspace))

@@ -1,9 +1,10 @@
-"""The Flexible Guidance Module: where to look for grasps. One interface, five kinds of request.
+"""The Flexible Guidance Module: where to look for grasps. One interface, six kinds of request.
 
 `select_centres(request, depth, intrinsics, ...)` returns `Centres`: region centres in the camera frame with the
-pixels they came from. Scene-level requests: `Uniform` (a pixel grid, no learning) and `Heatmap` (peaks of a
-learned grasp heatmap). Target-oriented requests: `Click`, `Box`, `Mask`; their `Centres.target_mask` tells the
-detector which pixels belong to the target, so that it can keep only grasps on it.
+pixels they came from. Scene-level requests: `Uniform` (a pixel grid, no learning), `Heatmap` (peaks of a
+learned grasp heatmap) and `Graspness` (points of high learned graspness). Target-oriented requests: `Click`,
+`Box`, `Mask`; their `Centres.target_mask` tells the detector which pixels belong to the target, so that it can
+keep only grasps on it.
 
 Pixels are (u, v) = (column, row), integer pixel centres, as in `flexlog.geometry`. Depth is float32 metres with
 0 / NaN / inf meaning no return. Where a chosen pixel has no depth, the median of the valid depth in its 3x3, then
@@ -17,6 +18,10 @@ Modes:
   suppressed (the angle test of HGGD's suppression does not apply: our heatmap has no angle); the best k
   (or max_centres) with depth are kept, best first. With an `allowed` mask, only allowed pixels with depth
   compete.
+- Graspness(k, threshold): the model's (H, W) graspness (GSNet's point-wise graspability, learned from the labels;
+  `flexlog.data.regional.label_graspness`); among the pixels with depth (and allowed) whose graspness reaches
+  threshold (evenly thinned to GRASPNESS_POOL), k (or max_centres) back-projected points by farthest point
+  sampling in 3-D, starting at the most graspable one: spread over every graspable surface, not only its peaks.
 - Click(pixels, radius_px, per_click, colour_step): for each click, the target is the disc of radius_px around it
   intersected with the segment under it: pixels inside the disc connected (4-neighbours) to the click through steps
   in depth below max(5 mm, 1 % of the click's depth) and, with an RGB image, steps in colour below colour_step
@@ -94,6 +99,22 @@ class Heatmap:
     def __post_init__(self):
         object.__setattr__(self, "k", _positive_int(self.k, "Heatmap.k"))
         object.__setattr__(self, "cell_px", _positive_int(self.cell_px, "Heatmap.cell_px"))
+
+
+@dataclass(frozen=True)
+class Graspness:
+    """Scene-level learned guidance (GSNet's point-wise graspness, Wang et al. 2021): the points whose predicted
+    graspness reaches `threshold`, k of them spread by farthest point sampling."""
+
+    k: int = 48
+    threshold: float = 0.1
+
+    def __post_init__(self):
+        object.__setattr__(self, "k", _positive_int(self.k, "Graspness.k"))
+        t = self.threshold
+        if isinstance(t, bool) or not isinstance(t, int | float) or not 0.0 <= t < 1.0:
+            raise GuidanceError(f"Graspness.threshold must be a number in [0, 1), got {t!r}")
+        object.__setattr__(self, "threshold", float(t))
 
 
 @dataclass(frozen=True)
@@ -179,7 +200,7 @@ class Mask:
         return f"Mask({len(u)} px of {self.mask.shape[1]}x{self.mask.shape[0]}{box})"
 
 
-GuidanceRequest = Uniform | Heatmap | Click | Box | Mask
+GuidanceRequest = Uniform | Heatmap | Graspness | Click | Box | Mask
 
 
 @dataclass
@@ -206,14 +227,14 @@ HeatmapModel = Callable[..., np.ndarray]  # (depth, intrinsics[, rgb=...]) -> (H
 
 
 # The requests that choose their centres among `select_centres`' allowed pixels (Uniform and Click ignore them).
-MASKABLE = (Heatmap, Box, Mask)
+MASKABLE = (Heatmap, Graspness, Box, Mask)
 # The target-oriented requests: they name one object, and grasps are kept on it only.
 TARGETED = (Click, Box, Mask)
 
 
 def select_centres(request: GuidanceRequest, depth: np.ndarray, intrinsics: Intrinsics, heatmap_model=None,
                    max_centres: int | None = None, seed: int = 0, *, rgb: np.ndarray | None = None,
-                   allowed: np.ndarray | None = None, plane=None) -> Centres:
+                   allowed: np.ndarray | None = None, plane=None, graspness_model=None) -> Centres:
     """Region centres for a guidance request (see the module docstring for each mode).
 
     depth: (H, W) float32 metres; heatmap_model: for Heatmap requests, a `heatmap_net.HeatmapNet` or any callable
@@ -225,6 +246,8 @@ def select_centres(request: GuidanceRequest, depth: np.ndarray, intrinsics: Intr
     the drop bin, say); Uniform and Click ignore it. plane: the support plane as (unit normal, point) in the camera
     frame, when the caller has fitted it already (the detector does, for its collision filter); a Click then uses
     it instead of fitting its own, and None means the Click fits one (`pointops.fit_support_plane`).
+    graspness_model: for Graspness requests, as heatmap_model (a HeatmapNet trained on graspness, or a callable
+    returning an (H, W) graspness in [0, 1]).
     """
     depth = check_depth(depth, intrinsics)
     valid = valid_depth_mask(depth)
@@ -243,6 +266,8 @@ def select_centres(request: GuidanceRequest, depth: np.ndarray, intrinsics: Intr
         return _uniform(request, depth, valid, intrinsics, max_centres, seed)
     if isinstance(request, Heatmap):
         return _heatmap(request, depth, usable, intrinsics, heatmap_model, max_centres, rgb, allowed is not None)
+    if isinstance(request, Graspness):
+        return _graspness(request, depth, usable, intrinsics, graspness_model, max_centres, rgb)
     if isinstance(request, Click):
         return _click(request, depth, valid, intrinsics, max_centres, seed, rgb, _checked_plane(plane))
     if isinstance(request, Box):
@@ -263,8 +288,8 @@ def select_centres(request: GuidanceRequest, depth: np.ndarray, intrinsics: Intr
             return Centres.empty("mask is empty", target_mask=request.mask.copy())
         return _in_target(request.mask.copy(), depth, usable, intrinsics, max_centres, "mask covers no valid depth"
                           + ("" if allowed is None else " among the allowed pixels"))
-    raise GuidanceError(f"unknown guidance request {type(request).__name__}: expected one of Uniform, Heatmap, Click, "
-                        f"Box, Mask")
+    raise GuidanceError(f"unknown guidance request {type(request).__name__}: expected one of Uniform, Heatmap, "
+                        f"Graspness, Click, Box, Mask")
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -380,6 +405,38 @@ def _heatmap(request: Heatmap, depth, valid, intrinsics: Intrinsics, model, max_
         return Centres.empty(reason, heatmap=heatmap)
     points = backproject(u[a], v[a], z[a], intrinsics).astype(np.float32)
     return Centres(points, np.column_stack([u[a], v[a]]).astype(np.int64), heatmap=heatmap)
+
+
+GRASPNESS_POOL = 16384  # graspable pixels the farthest point sampling starts from (evenly thinned beyond this)
+
+
+def _graspness(request: Graspness, depth, usable, intrinsics: Intrinsics, model, max_centres, rgb) -> Centres:
+    """Farthest point sampling (3-D, camera frame) over the usable pixels whose graspness reaches the threshold,
+    starting at the most graspable one."""
+    from flexlog.pointops import farthest_point_sample
+
+    if model is None:
+        raise GuidanceError("Graspness guidance needs a graspness_model (a HeatmapNet trained on graspness, or a "
+                            "callable returning an (H, W) graspness); got None")
+    graspness = _run_heatmap_model(model, depth, intrinsics, rgb)
+    k = request.k if max_centres is None else min(request.k, max_centres)
+    v, u = np.nonzero(usable & (graspness >= request.threshold))
+    if len(u) == 0:
+        return Centres.empty(f"no point's graspness reaches {request.threshold:g}", heatmap=graspness)
+    if len(u) > GRASPNESS_POOL:
+        pick = np.linspace(0, len(u) - 1, GRASPNESS_POOL).round().astype(np.int64)
+        u, v = u[pick], v[pick]
+    points = backproject(u, v, depth[v, u].astype(np.float64), intrinsics).astype(np.float32)
+    start = int(np.argmax(graspness[v, u]))
+    order = farthest_point_sample(_tensor(points[None]), min(k, len(u)), _tensor(np.array([start])),
+                                  _tensor(np.array([len(u)]))).numpy()[0]
+    return Centres(points[order], np.column_stack([u[order], v[order]]).astype(np.int64), heatmap=graspness)
+
+
+def _tensor(a: np.ndarray):
+    import torch
+
+    return torch.from_numpy(np.ascontiguousarray(a))
 
 
 def _support_plane(depth, valid, intrinsics: Intrinsics, seed: int):

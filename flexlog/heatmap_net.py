@@ -41,6 +41,7 @@ from torch import nn
 from flexlog.geometry import Intrinsics, check_depth, valid_depth_mask
 
 HEATMAP_KIND = "heatmap"
+GRASPNESS_KIND = "graspness"  # the same network learning point-wise graspness (flexlog.data.regional)
 DEPTH_SCALE_M = 0.1
 DEPTH_CLIP = 10.0
 PRIOR = 0.01
@@ -276,20 +277,20 @@ def heatmap_loss(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor
     return total, {"heatmap": float(total.detach())}
 
 
-def save_heatmap(path: str | Path, model: HeatmapNet, extra: dict | None = None) -> Path:
-    """Writes the heatmap network (config, weights) as a checkpoint of kind "heatmap"."""
+def save_heatmap(path: str | Path, model: HeatmapNet, extra: dict | None = None, kind: str = HEATMAP_KIND) -> Path:
+    """Writes the heatmap network (config, weights) as a checkpoint of kind "heatmap" (or "graspness")."""
     from flexlog.checkpoint import CheckpointError, save_checkpoint
 
     if not isinstance(model, HeatmapNet):
         raise CheckpointError(f"{path}: save_heatmap takes a HeatmapNet, got {type(model).__name__}")
-    return save_checkpoint(path, HEATMAP_KIND, asdict(model.config), model.state_dict(), extra)
+    return save_checkpoint(path, kind, asdict(model.config), model.state_dict(), extra)
 
 
-def load_heatmap(path: str | Path) -> tuple[HeatmapNet, dict]:
-    """(model in eval mode on the CPU, extra) from a checkpoint written by `save_heatmap`."""
+def load_heatmap(path: str | Path, kind: str = HEATMAP_KIND) -> tuple[HeatmapNet, dict]:
+    """(model in eval mode on the CPU, extra) from a checkpoint written by `save_heatmap` with this kind."""
     from flexlog.checkpoint import CheckpointError, load_checkpoint, load_model_state
 
-    checkpoint = load_checkpoint(path, HEATMAP_KIND)
+    checkpoint = load_checkpoint(path, kind)
     try:
         config = HeatmapConfig(**checkpoint.config)
     except (TypeError, ValueError) as e:

@@ -12,9 +12,9 @@ import numbers
 import numpy as np
 
 from flexlog.geometry import DepthError, Intrinsics, check_depth
-from flexlog.guidance import Box, Click, GuidanceError, GuidanceRequest, Heatmap, Mask, Uniform
+from flexlog.guidance import Box, Click, Graspness, GuidanceError, GuidanceRequest, Heatmap, Mask, Uniform
 
-GUIDANCE_TYPES = (Uniform, Heatmap, Click, Box, Mask)
+GUIDANCE_TYPES = (Uniform, Heatmap, Graspness, Click, Box, Mask)
 # A rigid transform's rotation is orthonormal to this (float32 poses pass), and a camera stands within this many
 # metres of the world origin (further says millimetres, or an uninitialised pose).
 ROTATION_TOLERANCE = 1e-4

@@ -45,6 +45,7 @@ from flexlog.model import LocalGraspModel, LoGConfig
 REGION_ARRAYS = ("points_L", "theta_bin", "theta_residual", "width_log", "label_R", "label_offset", "label_count",
                  "label_theta", "shift_angles", "scene")
 VIEW_ARRAYS = ("heatmap_x", "heatmap_target", "heatmap_valid", "view_scene")
+WHAT = ("both", "log", "heatmap", "graspness", "all")
 
 
 def _check(condition: bool, message: str) -> None:
@@ -131,12 +132,14 @@ class TrainConfig:
     checkpoint_every: int = 500
     log: LoGTraining = field(default_factory=LoGTraining)
     heatmap: HeatmapTraining = field(default_factory=HeatmapTraining)
+    graspness: HeatmapTraining = field(default_factory=HeatmapTraining)  # the graspness network, alike
 
     def validate(self) -> "TrainConfig":
         _check(self.val_every >= 2, f"val_every must be >= 2, got {self.val_every}")
         _check(self.threads >= 0 and self.checkpoint_every >= 1, "threads must be >= 0, checkpoint_every >= 1")
         self.log.validate()
         self.heatmap.validate()
+        self.graspness.validate()
         return self
 
 
@@ -151,14 +154,14 @@ def load_config(file: str | None = None, text: str | None = None) -> TrainConfig
 class TrainingData:
     """The shards of one `python -m flexlog.data` output folder, in memory (float16 stays float16 until batching)."""
 
-    def __init__(self, folder: str | os.PathLike, need_views: bool = True):
+    def __init__(self, folder: str | os.PathLike, need_views: bool = True, view_targets: tuple[str, ...] = ()):
         self.folder = Path(folder)
         shards = sorted(self.folder.glob("shard_*.npz"))
         if not shards:
             raise FileNotFoundError(f"{self.folder}: no shard_*.npz files (run python -m flexlog.data first)")
         config = self.folder / "config.yaml"
         self.config_text = config.read_text() if config.exists() else ""
-        names = REGION_ARRAYS + (VIEW_ARRAYS if need_views else ())
+        names = REGION_ARRAYS + (VIEW_ARRAYS + tuple(view_targets) if need_views else ())
         parts: dict[str, list] = {k: [] for k in names}
         for path in shards:
             try:
@@ -231,13 +234,13 @@ class TrainingData:
         shift = shift[np.all(np.isfinite(shift), axis=1)]
         return torch.from_numpy(np.ascontiguousarray(batch["points_L"])), targets, shift
 
-    def view_batch(self, idx: np.ndarray, flip: np.ndarray | None = None):
+    def view_batch(self, idx: np.ndarray, flip: np.ndarray | None = None, target: str = "heatmap_target"):
         """(x (B, C, H, W), target (B, 1, h, w), valid (B, 1, h, w)) float32 tensors; flip: (B,) bool, mirror
-        those samples left-right."""
+        those samples left-right; target: the view array to learn (heatmap_target or graspness_target)."""
         a = self.arrays
         idx = np.sort(idx)
         x = a["heatmap_x"][idx].astype(np.float32)
-        y = a["heatmap_target"][idx].astype(np.float32)[:, None]
+        y = a[target][idx].astype(np.float32)[:, None]
         v = a["heatmap_valid"][idx].astype(np.float32)[:, None]
         if flip is not None and flip.any():
             x[flip], y[flip], v[flip] = x[flip][..., ::-1], y[flip][..., ::-1], v[flip][..., ::-1]
@@ -563,13 +566,13 @@ def init_provenance(path: str | os.PathLike, extra: dict) -> dict:
 
 @torch.no_grad()
 def evaluate_heatmap(model: HeatmapNet, data: TrainingData, idx: np.ndarray, gamma: float,
-                     device: torch.device | None = None) -> dict:
+                     device: torch.device | None = None, kind: str = "heatmap") -> dict:
     """Validation loss and, per view, whether the arg-max of the prediction lies on the target (target > 0.5)."""
     device = device or torch.device("cpu")
     model.eval()
     total, hits, n = 0.0, 0, 0
     for start in range(0, len(idx), 16):
-        x, y, v = (_to(t, device) for t in data.view_batch(idx[start:start + 16]))
+        x, y, v = (_to(t, device) for t in data.view_batch(idx[start:start + 16], target=f"{kind}_target"))
         with torch.no_grad():
             logits = model(x)
         loss, _ = heatmap_loss(logits, y, v, gamma)
@@ -580,15 +583,18 @@ def evaluate_heatmap(model: HeatmapNet, data: TrainingData, idx: np.ndarray, gam
         hits += int((on & has).sum())
         n += int(has.sum())
     model.train()
-    return {"loss": {"heatmap": total / max(1, len(idx))}, "peak_on_target": hits / max(1, n)}
+    return {"loss": {kind: total / max(1, len(idx))}, "peak_on_target": hits / max(1, n)}
 
 
 def train_heatmap(config: TrainConfig, data: TrainingData, out: Path, show_progress: bool = True,
-                  device: torch.device | None = None) -> Path:
-    """Trains (or resumes) the heatmap network; returns the path of the finished ``heatmap.pt``."""
+                  device: torch.device | None = None, kind: str = "heatmap") -> Path:
+    """Trains (or resumes) the heatmap network, or with kind "graspness" the graspness network (the same
+    architecture on the same inputs, learning the views' graspness_target); returns the path of the finished
+    ``<kind>.pt``."""
     from tqdm import tqdm
 
-    cfg = config.heatmap
+    cfg = getattr(config, kind)
+    target = f"{kind}_target"
     train_idx, val_idx = data.split(config.val_every, view_level=True)
     _check(len(train_idx) >= 1, f"{data.folder}: no training views")
     expected = data.arrays["heatmap_x"].shape[1:]
@@ -603,7 +609,7 @@ def train_heatmap(config: TrainConfig, data: TrainingData, out: Path, show_progr
     optimiser = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = math.ceil(len(train_idx) / cfg.batch_size)
     total = steps_per_epoch * cfg.epochs
-    state_path = out / "heatmap_state.pt"
+    state_path = out / f"{kind}_state.pt"
     history: list[dict] = []
     epoch, step = 0, 0
     state = _load_state(state_path)
@@ -614,7 +620,7 @@ def train_heatmap(config: TrainConfig, data: TrainingData, out: Path, show_progr
         _set_rng_state(state, device)
         print(f"resuming heatmap training at epoch {epoch}")
     model.train()
-    bar = tqdm(total=total, initial=step, unit="step", disable=not show_progress, desc="heatmap")
+    bar = tqdm(total=total, initial=step, unit="step", disable=not show_progress, desc=kind)
     while epoch < cfg.epochs:
         rng = np.random.default_rng([config.seed, epoch, 77])
         running, count = 0.0, 0
@@ -622,10 +628,10 @@ def train_heatmap(config: TrainConfig, data: TrainingData, out: Path, show_progr
             for group in optimiser.param_groups:
                 group["lr"] = cfg.lr * _lr_factor(step, total, min(100, total // 10), 0.02)
             flip = rng.random(len(batch)) < 0.5 if cfg.flip else None
-            x, y, v = (_to(t, device) for t in data.view_batch(batch, flip))
+            x, y, v = (_to(t, device) for t in data.view_batch(batch, flip, target))
             loss, _ = heatmap_loss(model(x), y, v, cfg.focal_gamma)
             if not torch.isfinite(loss):
-                raise FloatingPointError(f"heatmap loss is {float(loss)} at epoch {epoch}")
+                raise FloatingPointError(f"{kind} loss is {float(loss)} at epoch {epoch}")
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()
@@ -633,42 +639,47 @@ def train_heatmap(config: TrainConfig, data: TrainingData, out: Path, show_progr
             count += 1
             step += 1
             bar.update(1)
-        history.append({"split": "train", "epoch_float": epoch + 1.0, "loss": {"heatmap": running / max(1, count)}})
+        history.append({"split": "train", "epoch_float": epoch + 1.0, "loss": {kind: running / max(1, count)}})
         if len(val_idx):
-            metrics = evaluate_heatmap(model, data, val_idx, cfg.focal_gamma, device=device)
+            metrics = evaluate_heatmap(model, data, val_idx, cfg.focal_gamma, device=device, kind=kind)
             history.append({"split": "val", "epoch_float": epoch + 1.0, **metrics})
-            bar.set_postfix(val=f"{metrics['loss']['heatmap']:.3f}", peak=f"{metrics['peak_on_target']:.2f}")
+            bar.set_postfix(val=f"{metrics['loss'][kind]:.3f}", peak=f"{metrics['peak_on_target']:.2f}")
         epoch += 1
         atomic_torch_save(state_path, {"model": model.state_dict(), "optimiser": optimiser.state_dict(), "epoch": epoch,
                                  "step": step, "history": history, **_rng_state(device)})
-        plot_history(history, out / "loss_heatmap.png", "heatmap loss")
-        (out / "history_heatmap.json").write_text(json.dumps(history, indent=1))
+        plot_history(history, out / f"loss_{kind}.png", f"{kind} loss")
+        (out / f"history_{kind}.json").write_text(json.dumps(history, indent=1))
     bar.close()
     model.cpu()
     extra = {"train_config": yaml_dump_typed(config), "data": data.describe(), "train_views": int(len(train_idx)),
              "val_views": int(len(val_idx)), "final_val": history[-1] if history else {}}
-    return save_heatmap(out / "heatmap.pt", model.eval(), extra)
+    return save_heatmap(out / f"{kind}.pt", model.eval(), extra, kind=kind)
 
 
 def run(config: TrainConfig, data_folder: str | os.PathLike, out: str | os.PathLike, what: str = "both",
         show_progress: bool = True, device: str = "cpu") -> dict[str, Path]:
-    """Trains the networks named by `what` ('both', 'log', 'heatmap') on `device` ('cpu', or 'cuda' when a GPU is
-    there: the same code path); returns their checkpoint paths."""
-    _check(what in ("both", "log", "heatmap"), f"what must be 'both', 'log' or 'heatmap', got {what!r}")
+    """Trains the networks named by `what` on `device` ('cpu', or 'cuda' when a GPU is there: the same code path);
+    returns their checkpoint paths. what: 'both' (the LoG and the heatmap network), 'log', 'heatmap', 'graspness'
+    or 'all' (the three)."""
+    _check(what in WHAT, f"what must be one of {list(WHAT)}, got {what!r}")
     torch_device = resolve_device(device)
     out = check_out_folder(out)
     if not Path(data_folder).is_dir():
         raise FileNotFoundError(f"--data {data_folder}: folder not found (python -m flexlog.data writes one)")
-    data = TrainingData(data_folder, need_views=what != "log")  # read before anything is written to `out`
+    # Read before anything is written to `out`.
+    data = TrainingData(data_folder, need_views=what != "log",
+                        view_targets=("graspness_target",) if what in ("graspness", "all") else ())
     _prepare_out(out, config)
     if config.threads:
         torch.set_num_threads(config.threads)
     print(f"{data.folder}: {len(data)} regions in {len(data.shards)} shards")
     paths = {}
-    if what in ("both", "log"):
+    if what in ("both", "log", "all"):
         paths["log"] = train_log(config, data, out, show_progress, torch_device)
-    if what in ("both", "heatmap"):
+    if what in ("both", "heatmap", "all"):
         paths["heatmap"] = train_heatmap(config, data, out, show_progress, torch_device)
+    if what in ("graspness", "all"):
+        paths["graspness"] = train_heatmap(config, data, out, show_progress, torch_device, kind="graspness")
     return paths
 
 
@@ -679,7 +690,7 @@ def main(argv=None) -> None:
     parser.add_argument("--out", required=True, help="run folder (checkpoints, states, loss PNGs)")
     parser.add_argument("--config_file", help="YAML file of a TrainConfig")
     parser.add_argument("--config_text", help="YAML overrides on top, e.g. '{log: {epochs: 2}}'")
-    parser.add_argument("--what", default="both", choices=("both", "log", "heatmap"))
+    parser.add_argument("--what", default="both", choices=WHAT)
     parser.add_argument("--device", default="cpu", help="cpu (default), or cuda / cuda:N to train on a GPU")
     parser.add_argument("--no_progress", action="store_true")
     args = parser.parse_args(argv)

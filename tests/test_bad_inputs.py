@@ -430,6 +430,8 @@ TRIALS_CLI_CASES = [
     ("workers 0", ["--workers", "0"], "workers"),
     ("unknown planner", ["--planner", "Dijkstra"], "planner"),
     ("LoG checkpoint missing", ["--log_checkpoint", "/nonexistent/log.pt"], "not found"),
+    ("graspness checkpoint missing", ["--guidance", "graspness", "--graspness_checkpoint", "/nonexistent/g.pt"],
+     "not found"),
     ("config file missing", ["--config_file", "/nonexistent/trials.yaml"], "not found"),
     ("config text bad YAML", ["--config_text", "{scenes: ["], "YAML"),
     ("config text unknown key", ["--config_text", "{scnes: 2}"], "scnes"),

@@ -236,3 +236,21 @@ def test_both_detectors_implement_the_detection_contract(detector):
         assert len(none.grasps) == 0 and "empty" in none.reason and none.timings["total"] > 0
         assert len(some.grasps) > 0 and some.reason == "" and some.timings["total"] > 0
         assert not any(name.startswith("last") for name in vars(d))
+
+
+def test_graspness_guidance_detects_on_the_graspable_pixels_and_falls_back_without_any():
+    from flexlog.guidance import Graspness
+
+    _, view, intrinsics = rendered_view()
+    target = view.visible_objects()[0]
+    graspness = (view.label == target.label).astype(np.float32)
+    shipped = FlexLoG.pretrained()
+    det = FlexLoG(shipped.model, graspness_model=lambda depth, intr: graspness)
+    detection = det.detect(view.depth, intrinsics, Graspness(k=16))
+    assert len(detection.grasps) > 0 and detection.n_regions <= 16 and not detection.fallback_from
+    np.testing.assert_array_equal(detection.guidance_heatmap, graspness)
+    nothing = FlexLoG(shipped.model, graspness_model=lambda depth, intr: np.zeros_like(graspness))
+    fallback = nothing.detect(view.depth, intrinsics, Graspness())
+    assert fallback.fallback_from.startswith("no point's graspness reaches") and len(fallback.grasps) > 0
+    with pytest.raises(TypeError, match="graspness_model"):
+        FlexLoG(shipped.model, graspness_model="graspness.pt")

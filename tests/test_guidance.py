@@ -1,4 +1,4 @@
-"""Tests of flexlog/guidance.py (the five guidance modes) and flexlog/heatmap_net.py (the learned heatmap)."""
+"""Tests of flexlog/guidance.py (the six guidance modes) and flexlog/heatmap_net.py (the learned heatmap)."""
 
 import numpy as np
 import pytest
@@ -491,3 +491,55 @@ def test_heatmap_checkpoint_round_trip(tmp_path):
     save_checkpoint(tmp_path / "wrong.pt", "heatmap", {"base_channels": 16}, net.state_dict())
     with pytest.raises(CheckpointError, match="does not match"):
         load_heatmap(tmp_path / "wrong.pt")
+
+
+def test_graspness_mode_spreads_k_centres_over_the_graspable_pixels():
+    from flexlog.guidance import Graspness
+
+    depth = _scene()
+    graspness = np.zeros(depth.shape, np.float32)
+    u0, v0, u1, v1 = BOX
+    graspness[v0:v1, u0:u1] = 0.5
+    graspness[240, 350] = 0.9  # the most graspable pixel starts the sampling
+    centres = select_centres(Graspness(k=12), depth, INTR, graspness_model=lambda d, i: graspness)
+    assert len(centres) == 12
+    np.testing.assert_array_equal(centres.heatmap, graspness)
+    u, v = centres.pixels[:, 0], centres.pixels[:, 1]
+    assert np.all((u >= u0) & (u < u1) & (v >= v0) & (v < v1))
+    assert tuple(centres.pixels[0]) == (350, 240)
+    np.testing.assert_allclose(centres.points_C[:, 2], BOX_TOP, atol=1e-6)
+    # Farthest point sampling: the picks spread over the box top, no two close together.
+    d = np.linalg.norm(centres.points_C[:, None] - centres.points_C[None], axis=-1) + np.eye(12)
+    assert d.min() > 0.02
+    assert len(select_centres(Graspness(k=12), depth, INTR, graspness_model=lambda d, i: graspness,
+                              max_centres=5)) == 5
+    # The allowed mask and the threshold bound the candidates.
+    allowed = np.zeros(depth.shape, bool)
+    allowed[v0:v1, u0:(u0 + u1) // 2] = True
+    left = select_centres(Graspness(k=12), depth, INTR, graspness_model=lambda d, i: graspness, allowed=allowed)
+    assert np.all(left.pixels[:, 0] < (u0 + u1) // 2)
+    none = select_centres(Graspness(threshold=0.95), depth, INTR, graspness_model=lambda d, i: graspness)
+    assert len(none) == 0 and "0.95" in none.reason
+
+
+def test_graspness_mode_needs_a_model_and_a_sane_threshold():
+    from flexlog.guidance import Graspness
+
+    with pytest.raises(GuidanceError, match="graspness_model"):
+        select_centres(Graspness(), _scene(), INTR)
+    for bad in (-0.1, 1.0, "high", True):
+        with pytest.raises(GuidanceError, match="Graspness.threshold"):
+            Graspness(threshold=bad)
+    with pytest.raises(GuidanceError, match="Graspness.k"):
+        Graspness(k=0)
+
+
+def test_a_graspness_checkpoint_is_not_a_heatmap_checkpoint(tmp_path):
+    from flexlog.heatmap_net import GRASPNESS_KIND
+
+    net = HeatmapNet(HeatmapConfig(base_channels=4, levels=2, input_long_side=64, output_stride=2))
+    path = save_heatmap(tmp_path / "graspness.pt", net, kind=GRASPNESS_KIND)
+    loaded, _ = load_heatmap(path, GRASPNESS_KIND)
+    assert loaded.config == net.config
+    with pytest.raises(CheckpointError, match="'graspness' checkpoint, expected 'heatmap'"):
+        load_heatmap(path)

@@ -88,3 +88,33 @@ def test_unknown_objects_are_skipped(scene):
     fewer = scene_labels(view, partial, CONFIG)
     assert set(fewer.object_id.tolist()) <= set(labels.object_id.tolist())
     assert len(scene_labels(view, {}, CONFIG)) == 0
+
+
+def test_point_graspness_is_the_share_of_a_points_configurations_that_are_good_labels(scene):
+    from flexlog.data.regional import GRASPNESS_MU, point_graspness
+
+    view, grasps, labels = scene
+    names = [o.name for o in view.objects]
+    per_point = point_graspness(labels, grasps, names)
+    assert set(per_point) == set(range(len(names)))
+    i = int(np.argmax([g.max() for g in per_point.values()]))
+    og = grasps[names[i]]
+    p = int(np.argmax(per_point[i]))
+    tried = np.count_nonzero(og.point_index == p)
+    mine = (labels.meta["object_index"] == i) & (labels.meta["point_index"] == p)
+    good = mine & (labels.meta["mu"] > 0) & (labels.meta["mu"] <= GRASPNESS_MU)
+    assert 0 < per_point[i][p] <= 1 and per_point[i][p] == pytest.approx(good.sum() / tried)
+    assert all(np.all((g >= 0) & (g <= 1)) for g in per_point.values())
+
+
+def test_the_graspness_image_lies_on_objects_and_peaks_at_one(scene):
+    from flexlog.data.regional import graspness_sample, label_graspness
+
+    view, grasps, labels = scene
+    image = label_graspness(view, labels, grasps)
+    assert image.shape == view.depth.shape and image.dtype == np.float32
+    assert image.max() == pytest.approx(1.0)
+    on_objects = np.isin(view.label, [o.label for o in view.objects])
+    assert not image[~on_objects].any() and image[on_objects].mean() > 0
+    target, valid = graspness_sample(view, labels, grasps)
+    assert target.shape == valid.shape and 0 < target.max() <= 1

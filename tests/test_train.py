@@ -10,7 +10,7 @@ import torch
 
 from flexlog import train
 from flexlog.anchors import initial_anchors
-from flexlog.checkpoint import load_log
+from flexlog.checkpoint import CheckpointError, load_log
 from flexlog.data.regional import heatmap_sample, make_samples
 from flexlog.geometry import Intrinsics, backproject
 from flexlog.grasp import GraspSet, rotation_from_angles
@@ -21,7 +21,7 @@ from flexlog.regions import RegionConfig, local_frames
 INTR = Intrinsics(848, 480, 430, 430, 423.5, 239.5)
 TINY = ("{val_every: 3, checkpoint_every: 3, log: {epochs: 2, batch_size: 16, shift_epochs: 1, "
         "shift_update_every: 200, warmup_steps: 2, model: {n_points: 128, width: 8, stage_points: [32, 8, 2], "
-        "k: 8, head_hidden: 32}}, heatmap: {epochs: 2, batch_size: 2}}")
+        "k: 8, head_hidden: 32}}, heatmap: {epochs: 2, batch_size: 2}, graspness: {epochs: 2, batch_size: 2}}")
 
 
 def _scene(seed: int):
@@ -53,7 +53,8 @@ def make_data(folder, scenes=6):
                   "label_offset": sets.offset.astype(np.float16), "label_count": sets.count,
                   "label_theta": sets.theta, "shift_angles": sets.shift_angles.astype(np.float16),
                   "heatmap_x": x[None].astype(np.float16), "heatmap_target": target[None].astype(np.float16),
-                  "heatmap_valid": valid[None], "view_scene": np.array([s]), "view_index": np.array([0])}
+                  "heatmap_valid": valid[None], "view_scene": np.array([s]), "view_index": np.array([0]),
+                  "graspness_target": (0.5 * target)[None].astype(np.float16)}
         np.savez(folder / f"shard_{s:05d}.npz", **arrays)
     return folder
 
@@ -296,3 +297,22 @@ def test_training_on_an_explicit_device_matches_the_default(data, tmp_path):
     explicit = train.run(config, data, tmp_path / "b", what="log", show_progress=False, device="cpu")["log"]
     a, b = _state(default)[0], _state(explicit)[0]
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_the_graspness_network_trains_on_the_views_graspness(data, tmp_path):
+    from flexlog.heatmap_net import GRASPNESS_KIND
+
+    paths = train.run(train.load_config(text=TINY), data, tmp_path / "run", what="graspness", show_progress=False)
+    assert set(paths) == {"graspness"} and paths["graspness"].name == "graspness.pt"
+    net, extra = load_heatmap(paths["graspness"], GRASPNESS_KIND)
+    assert extra["train_views"] == 4 and np.isfinite(extra["final_val"]["loss"]["graspness"])
+    assert (tmp_path / "run" / "loss_graspness.png").stat().st_size > 100
+    with pytest.raises(CheckpointError, match="expected 'heatmap'"):
+        load_heatmap(paths["graspness"])
+    old = tmp_path / "old"
+    old.mkdir()
+    for shard in sorted(data.glob("shard_*.npz")):  # data written before the graspness target
+        with np.load(shard) as a:
+            np.savez(old / shard.name, **{k: a[k] for k in a.files if k != "graspness_target"})
+    with pytest.raises(ValueError, match="missing arrays.*graspness_target"):
+        train.run(train.load_config(text=TINY), old, tmp_path / "old_run", what="graspness", show_progress=False)

@@ -26,6 +26,7 @@ def main(argv=None) -> int:
     parser.add_argument("--guidance", choices=GUIDANCE, help="FlexLoG's scene-level guidance (detector.guidance)")
     parser.add_argument("--log_checkpoint", help="FlexLoG LoG weights (detector.log_checkpoint)")
     parser.add_argument("--heatmap_checkpoint", help="FlexLoG heatmap weights (detector.heatmap_checkpoint)")
+    parser.add_argument("--graspness_checkpoint", help="FlexLoG graspness weights (detector.graspness_checkpoint)")
     parser.add_argument("--planner", help="OMPL planner (pick.planner.planner)")
     parser.add_argument("--seed", type=int)
     parser.add_argument("--no_replay", action="store_true", help="skip Meshcat and the replays")
@@ -43,6 +44,7 @@ def main(argv=None) -> int:
     overrides = dict(settings=args.settings, scenes=args.scenes, objects=list(args.objects) if args.objects else None,
                      split=args.split, mesh_dir=args.mesh_dir, detectors=args.detectors, guidance=args.guidance,
                      log_checkpoint=args.log_checkpoint, heatmap_checkpoint=args.heatmap_checkpoint,
+                     graspness_checkpoint=args.graspness_checkpoint,
                      planner=args.planner, seed=args.seed, replay=False if args.no_replay else None)
     config_file = args.config_file
     if args.resume and config_file is None and args.config_text is None and all(

@@ -20,12 +20,13 @@ from station.scenario import ObjectsConfig, Scenario
 
 SETTINGS = ("cluttered", "arranged", "click")
 DETECTORS = ("flexlog", "antipodal")
-GUIDANCE = ("heatmap", "uniform")
+GUIDANCE = ("heatmap", "uniform", "graspness")
 # Keys that moved into the nested config; the CLI's shortcuts (--split, --mesh_dir, --planner, --guidance,
 # --log_checkpoint, --heatmap_checkpoint) write there.
 MOVED_KEYS = {"split": "station.objects.split", "mesh_dir": "station.objects.mesh_dir",
               "planner": "pick.planner.planner", "guidance": "detector.guidance",
-              "log_checkpoint": "detector.log_checkpoint", "heatmap_checkpoint": "detector.heatmap_checkpoint"}
+              "log_checkpoint": "detector.log_checkpoint", "heatmap_checkpoint": "detector.heatmap_checkpoint",
+              "graspness_checkpoint": "detector.graspness_checkpoint"}
 
 
 class TrialsConfigError(ValueError):
@@ -42,13 +43,15 @@ def default_station() -> Scenario:
 @dataclass
 class TrialsDetector:
     """The detectors' settings. guidance: FlexLoG's scene-level guidance in cluttered / arranged (heatmap or
-    uniform; click uses the clicks); log_checkpoint, heatmap_checkpoint: FlexLoG's weights ("" = the shipped ones);
+    uniform or graspness; click uses the clicks); log_checkpoint, heatmap_checkpoint, graspness_checkpoint: FlexLoG's
+    weights ("" = the shipped ones);
     flexlog, antipodal: each detector's config (`FlexLoGConfig`, `AntipodalConfig`; their `workspace` follows
     each scene's clutter region, so it stays unset)."""
 
     guidance: str = "heatmap"
     log_checkpoint: str = ""
     heatmap_checkpoint: str = ""
+    graspness_checkpoint: str = ""  # "" = the shipped ones; graspness guidance needs them
     flexlog: FlexLoGConfig = field(default_factory=FlexLoGConfig)
     antipodal: AntipodalConfig = field(default_factory=AntipodalConfig)
 
@@ -134,10 +137,17 @@ class TrialsConfig:
             fail(f"pick.planner.planner {self.pick.planner.planner!r} is not an OMPL planner here; available: "
                  f"{available_planners()}")
         if "flexlog" in self.detectors:
-            for name in ("log_checkpoint", "heatmap_checkpoint"):
+            for name in ("log_checkpoint", "heatmap_checkpoint", "graspness_checkpoint"):
                 path = getattr(self.detector, name)
                 if path and not Path(path).is_file():
                     fail(f"detector.{name}: checkpoint not found: {path}")
+            if self.detector.guidance == "graspness":
+                from experiments.pipeline import graspness_checkpoint
+
+                try:
+                    graspness_checkpoint(self.detector.graspness_checkpoint, needed=True)
+                except FileNotFoundError as e:
+                    fail(f"detector.guidance graspness: {e}")
         return self
 
     def _validate_nested(self) -> None:

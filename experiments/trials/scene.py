@@ -77,7 +77,8 @@ class _Simulation:
         detector = config.detector
         pipeline_config = PipelineConfig(scenario=scenario, detector=job.detector,
                                          log_checkpoint=detector.log_checkpoint,
-                                         heatmap_checkpoint=detector.heatmap_checkpoint, guidance=detector.guidance,
+                                         heatmap_checkpoint=detector.heatmap_checkpoint,
+                                         graspness_checkpoint=detector.graspness_checkpoint, guidance=detector.guidance,
                                          flexlog=detector.flexlog, antipodal=detector.antipodal, pick=pick,
                                          seed=job.seed)
         self.meshcat = _meshcat() if (use_meshcat and config.replay) else None

@@ -11,6 +11,7 @@ covers scenes [i * shard_size, (i + 1) * shard_size) and is written atomically a
     scene: (R,) int64 scene index; view: (R,) int64 view index within the scene
     heatmap_x: (V, C, rows, cols) float16 heatmap-network input of each view's noisy depth (default HeatmapConfig)
     heatmap_target: (V, r, c) float16 and heatmap_valid: (V, r, c) bool, its target (regional.heatmap_sample)
+    graspness_target: (V, r, c) float16, the graspness network's target on the same input (regional.graspness_sample)
     view_scene, view_index: (V,) int64, the scene and view of each heatmap sample
 
 plus one json line in ``manifest.jsonl`` (shard, scenes, regions, views, seconds, failed). Finished shards (their file
@@ -203,8 +204,8 @@ def scenario_for(config: DatagenConfig, scene: int):
 
 REGION_FIELDS = ("points_L", *TARGET_FIELDS, "label_R", "label_offset", "label_count", "label_theta",
                  "shift_angles", "scene", "view")
-VIEW_FIELDS = ("heatmap_x", "heatmap_target", "heatmap_valid", "view_scene", "view_index")
-_FLOAT16 = ("points_L", "label_R", "label_offset", "shift_angles", "heatmap_x", "heatmap_target")
+VIEW_FIELDS = ("heatmap_x", "heatmap_target", "heatmap_valid", "graspness_target", "view_scene", "view_index")
+_FLOAT16 = ("points_L", "label_R", "label_offset", "shift_angles", "heatmap_x", "heatmap_target", "graspness_target")
 
 
 def generate_scene(config: DatagenConfig, scene: int) -> dict[str, np.ndarray]:
@@ -212,7 +213,7 @@ def generate_scene(config: DatagenConfig, scene: int) -> dict[str, np.ndarray]:
     (V leading)."""
     from flexlog.anchors import initial_anchors
     from flexlog.data.labels import object_grasps_for, scene_labels
-    from flexlog.data.regional import heatmap_sample, make_samples
+    from flexlog.data.regional import graspness_sample, heatmap_sample, make_samples
     from station.clutter import scene_for
     from station.render import render_scene
 
@@ -242,6 +243,7 @@ def generate_scene(config: DatagenConfig, scene: int) -> dict[str, np.ndarray]:
         parts["heatmap_x"].append(x[None])
         parts["heatmap_target"].append(target[None])
         parts["heatmap_valid"].append(valid[None])
+        parts["graspness_target"].append(graspness_sample(view, labels, grasps)[0][None])
         parts["view_scene"].append(np.array([scene], np.int64))
         parts["view_index"].append(np.array([v], np.int64))
     return {k: _as_stored(k, np.concatenate(a)) for k, a in parts.items()}

@@ -34,7 +34,7 @@ from flexlog.anchors import POSITIVE_THRESHOLD, anchor_rotations, soft_anchor_la
 from flexlog.geometry import Intrinsics, backproject, check_depth, depth_to_points, project, valid_depth_mask
 from flexlog.grasp import FLIP, GraspSet, angles_from_rotation
 from flexlog.guidance import Centres
-from flexlog.heatmap_net import HeatmapConfig, gaussian_heatmap, heatmap_input
+from flexlog.heatmap_net import HeatmapConfig, HeatmapGrid, gaussian_heatmap, heatmap_input
 from flexlog.loss import LoGTargets
 from flexlog.model import encode_theta
 from flexlog.regions import RegionConfig, Regions, make_regions
@@ -234,3 +234,73 @@ def heatmap_sample(view, labels: GraspSet, config: HeatmapConfig | None = None):
     rows, cols = grid.output_shape
     target = padded.reshape(rows, s, cols, s).max(axis=(1, 3))
     return x.numpy(), target, grid.output_mask(valid_depth_mask(depth))
+
+
+GRASPNESS_MU = 0.8  # a label counts toward its point's graspness when in force closure at this friction or less
+
+
+def point_graspness(labels: GraspSet, object_grasps: dict, object_names: list[str],
+                    mu_max: float = GRASPNESS_MU) -> dict[int, np.ndarray]:
+    """Graspness of each annotated surface point (GSNet's point-wise graspness, Wang et al. 2021): the share of
+    the point's grasp configurations (approach views x in-plane angles x depths, `annotate.ObjectGrasps`) that
+    are labels of this view (`labels.scene_labels`: valid, on the camera's side, observed, clear of the table and
+    the scene) and in force closure at mu <= mu_max. Returns {object index in the view: (n_points,) float32}.
+    labels: a `scene_labels` result (its meta holds mu, point_index and object_index)."""
+    meta = labels.meta
+    out = {}
+    mu = np.asarray(meta["mu"])
+    good = (mu > 0) & (mu <= mu_max)  # 0: no force closure at any friction tried
+    for i, name in enumerate(object_names):
+        og = object_grasps.get(name)
+        if og is None:
+            continue
+        tried = np.bincount(og.point_index, minlength=len(og.points)).astype(np.float64)
+        mine = good & (np.asarray(meta["object_index"]) == i)
+        held = np.bincount(np.asarray(meta["point_index"])[mine], minlength=len(og.points)).astype(np.float64)
+        out[i] = (held / np.maximum(tried, 1.0)).astype(np.float32)
+    return out
+
+
+def label_graspness(view, labels: GraspSet, object_grasps: dict, mu_max: float = GRASPNESS_MU) -> np.ndarray:
+    """(H, W) float32 graspness image in [0, 1]: each pixel of an object (the view's label image) takes the
+    `point_graspness` of its object's nearest annotated surface point (its ideal-depth point moved into the object
+    frame), the table and the background 0; divided by the image's maximum, as GSNet normalises per scene."""
+    from scipy.spatial import cKDTree
+
+    depth = np.asarray(view.depth_ideal, dtype=np.float64)
+    H, W = depth.shape
+    intrinsics = Intrinsics.from_matrix(view.K, W, H)
+    names = [o.name for o in view.objects]
+    per_point = point_graspness(labels, object_grasps, names, mu_max)
+    out = np.zeros((H, W), dtype=np.float32)
+    label_image = np.asarray(view.label)
+    for i, obj in enumerate(view.objects):
+        if i not in per_point or not per_point[i].any():
+            continue
+        v, u = np.nonzero((label_image == obj.label) & np.isfinite(depth) & (depth > 0))
+        if len(u) == 0:
+            continue
+        p_C = backproject(u, v, depth[v, u], intrinsics)
+        X_OC = np.linalg.inv(np.asarray(obj.X_CO, dtype=np.float64))
+        p_O = p_C @ X_OC[:3, :3].T + X_OC[:3, 3]
+        nearest = cKDTree(object_grasps[obj.name].points).query(p_O)[1]
+        out[v, u] = per_point[i][nearest]
+    peak = float(out.max())
+    return out / peak if peak > 0 else out
+
+
+def graspness_sample(view, labels: GraspSet, object_grasps: dict, config: HeatmapConfig | None = None):
+    """Training target of the graspness network from one view: (target (r, c) float32, valid (r, c) bool) at the
+    network's output resolution, beside `heatmap_sample`'s input (the same x). The target is `label_graspness`
+    area-averaged into each output cell (a dense field, not peaks); valid as for the heatmap."""
+    config = config if config is not None else HeatmapConfig()
+    depth = np.asarray(view.depth, dtype=np.float32)
+    grid = HeatmapGrid.for_image(depth.shape, config)
+    full = label_graspness(view, labels, object_grasps)
+    h, w = grid.resized_shape
+    padded = np.zeros(grid.padded_shape, np.float32)
+    padded[:h, :w] = cv2.resize(full, (w, h), interpolation=cv2.INTER_AREA)
+    s = grid.stride
+    rows, cols = grid.output_shape
+    target = padded.reshape(rows, s, cols, s).mean(axis=(1, 3))
+    return target, grid.output_mask(valid_depth_mask(depth))
