@@ -134,6 +134,8 @@ def _worker(args) -> list[dict]:
     from experiments.pipeline import torch_threads
 
     torch.set_num_threads(torch_threads(config.detector.guidance, workers))
+    if workers > 1 and not config.detector.flexlog.threads:  # the workers share the cores
+        config.detector.flexlog.threads = max(1, (os.cpu_count() or 1) // workers)
     try:
         return run_scene(config, job, Path(out), emit=lambda r: _append_while_parent(results, r, parent),
                          use_meshcat=replay)
@@ -268,6 +270,7 @@ def _run_ray(config, jobs, out: Path, address: str, results: Path, tally) -> Non
 
         cfg = config_from_text(text)
         torch.set_num_threads(torch_threads(cfg.detector.guidance, workers=os.cpu_count() or 1))  # one core per task
+        cfg.detector.flexlog.threads = cfg.detector.flexlog.threads or 1
         with tempfile.TemporaryDirectory() as tmp:  # the node writes locally; records and files come back
             records = run_scene(cfg, job, Path(tmp), use_meshcat=cfg.replay)
             files = {str(p.relative_to(tmp)): p.read_bytes() for p in Path(tmp).rglob("*") if p.is_file()}
