@@ -47,8 +47,8 @@ test: setup
 # resumes when rerun).
 weights: setup
 	$(PY) -m flexlog.data --out $(DATA) --config_file flexlog/weights/data.yaml --workers $(WORKERS)
-	$(PY) -m flexlog.train --data $(DATA) --out $(TRAIN_OUT) --config_file flexlog/weights/train.yaml
-	cp $(TRAIN_OUT)/log.pt $(TRAIN_OUT)/heatmap.pt flexlog/weights/
+	$(PY) -m flexlog.train --data $(DATA) --out $(TRAIN_OUT) --config_file flexlog/weights/train.yaml --what all
+	cp $(TRAIN_OUT)/log.pt $(TRAIN_OUT)/heatmap.pt $(TRAIN_OUT)/graspness.pt flexlog/weights/
 
 # The model ablation and AP against corpus size (docs/benchmarks.md, "Model ablation"): four LoG encoders trained
 # alike on the first 200 scenes of the shipped weights' data, and the default encoder on 200 scenes drawn from
