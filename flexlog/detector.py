@@ -210,6 +210,11 @@ class FlexLoG:
             self.detect(depth, intrinsics, guidance)
         finally:
             self.config.workspace = saved
+        # One full batch, as the uniform grid sends: the runtime sizes its buffers for it now.
+        n = self.model.config.n_points
+        regions = np.random.default_rng(0).uniform(-0.05, 0.05, (self.config.batch_size, n, 3)).astype(np.float32)
+        with torch.inference_mode(), single_threaded_blas():
+            self.runners()[0](torch.from_numpy(regions))
 
     def detect(self, depth: np.ndarray, intrinsics: Intrinsics, guidance: GuidanceRequest | None = None,
                X_WC: np.ndarray | None = None, seed: int = 0, rgb: np.ndarray | None = None) -> Detection:
