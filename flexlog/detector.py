@@ -195,19 +195,25 @@ class FlexLoG:
         return detector
 
     def warm_up(self) -> None:
-        """Load what the first detection would otherwise wait for (the compiled kernels from their cache, the ONNX
-        sessions and their first run's allocations) with one detection on a synthetic table and box, so that the
-        first real detection runs at full speed. `from_checkpoint` calls it."""
+        """Load what the first detection would otherwise wait for (the compiled kernels from their cache, or
+        compiled for the argument types a detection passes; the ONNX sessions and their first run's allocations)
+        with detections on a synthetic table and box, seen from above, with a workspace box (heatmap or graspness
+        guidance, and the uniform grid), and one full batch of regions, so that the first real detection runs at
+        full speed. `from_checkpoint` calls it."""
         compiled.warm_up()
         self.runners()
         intrinsics = Intrinsics(424, 240, 300.0, 300.0, 211.5, 119.5)
         depth = np.full(intrinsics.shape, 0.8, dtype=np.float32)
         depth[90:150, 170:250] = 0.72
-        guidance = Heatmap() if self.heatmap_model is not None else Uniform(grid_px=24)
+        X_WC = np.diag([1.0, -1.0, -1.0, 1.0])  # looking straight down from 0.8 m onto the table at z = 0
+        X_WC[:3, 3] = [0.5, 0.0, 0.8]
         saved = self.config.workspace
-        self.config.workspace = []  # the synthetic scene lies wherever the real workspace is not
+        self.config.workspace = [0.2, 0.8, -0.4, 0.4, -0.05, 0.5]  # the synthetic scene's, not the real one
         try:
-            self.detect(depth, intrinsics, guidance)
+            for guidance in (Heatmap() if self.heatmap_model is not None else None,
+                             Graspness() if self.graspness_model is not None else None, Uniform(grid_px=24)):
+                if guidance is not None:
+                    self.detect(depth, intrinsics, guidance, X_WC=X_WC)
         finally:
             self.config.workspace = saved
         # One full batch, as the uniform grid sends: the runtime sizes its buffers for it now.
