@@ -532,8 +532,10 @@ def warm_up() -> None:
     fps(np.zeros((1, 2, 3), np.float32), 2, 2, np.zeros(1, np.int64), np.full(1, 2, np.int64))
     row_keys(np.ones((2, 3), np.float32))
     cell_argmax(np.zeros((3, 3), np.float32), np.ones((3, 3), np.bool_), 2)
-    backproject_valid(np.ones((1, 1), np.float32), np.zeros(1, np.float32), np.zeros(1, np.float32),
-                      np.ones(1, np.int64))
+    for writeable in (True, False):  # a camera's image often comes read-only: numba types it apart
+        depth = np.ones((1, 1), np.float32)
+        depth.flags.writeable = writeable
+        backproject_valid(depth, np.zeros(1, np.float32), np.zeros(1, np.float32), np.ones(1, np.int64))
     in_box(np.zeros((1, 3), np.float32), np.eye(3), np.zeros(3), -np.ones(3), np.ones(3))
     take_below(np.zeros((1, 3), np.float32), np.zeros(1, np.float32), 1.0, np.zeros((1, 3), np.float32))
     one_index = np.zeros(1, np.int64)
