@@ -1,5 +1,5 @@
 """Ready a fresh install for full-speed detection: compile the numba kernels into their cache and export the shipped
-networks to ONNX into theirs (`flexlog.runtime`), then run one detection on a synthetic table. `make setup` runs it,
+networks to ONNX into theirs (`flexlog.runtime`), with the detector's warm-up detections. `make setup` runs it,
 so that the first detection of `make demo` is as fast as the rest.
 
     python -m flexlog.prepare
@@ -9,11 +9,10 @@ import argparse
 import sys
 import time
 
-import numpy as np
-
 
 def prepare() -> dict[str, float]:
-    """Seconds spent on each step: compiling the kernels, loading and exporting the networks, one detection."""
+    """Seconds spent on each step: compiling the kernels, then loading the shipped networks, exporting them on a
+    first run and warming up (`FlexLoG.warm_up`: detections on a synthetic table)."""
     seconds = {}
     tic = time.perf_counter()
     from flexlog import compiled
@@ -22,17 +21,9 @@ def prepare() -> dict[str, float]:
     seconds["kernels"] = time.perf_counter() - tic
     tic = time.perf_counter()
     from flexlog.detector import FlexLoG
-    from flexlog.geometry import Intrinsics
-    from flexlog.guidance import Heatmap
 
-    detector = FlexLoG.pretrained()  # exports the networks on a first run, then warms up with one detection
-    seconds["networks"] = time.perf_counter() - tic
-    tic = time.perf_counter()
-    intrinsics = Intrinsics(848, 480, 600.0, 600.0, 423.5, 239.5)
-    depth = np.full(intrinsics.shape, 0.8, dtype=np.float32)  # a table seen from 0.8 m, a box on it
-    depth[200:280, 380:460] = 0.74
-    detector.detect(depth, intrinsics, Heatmap())
-    seconds["detection"] = time.perf_counter() - tic
+    FlexLoG.pretrained()
+    seconds["networks and warm-up"] = time.perf_counter() - tic
     return seconds
 
 

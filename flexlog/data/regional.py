@@ -226,14 +226,19 @@ def heatmap_sample(view, labels: GraspSet, config: HeatmapConfig | None = None):
     depth = np.asarray(view.depth, dtype=np.float32)
     intrinsics = Intrinsics.from_matrix(view.K, depth.shape[1], depth.shape[0])
     x, grid = heatmap_input(depth, intrinsics, config)
-    full = label_heatmap(labels, intrinsics)
+    target = _at_output(label_heatmap(labels, intrinsics), grid, cv2.INTER_LINEAR, np.max)
+    return x.numpy(), target, grid.output_mask(valid_depth_mask(depth))
+
+
+def _at_output(full: np.ndarray, grid: HeatmapGrid, interpolation: int, reduce) -> np.ndarray:
+    """An image-size target resized to the network input (zero padding) and reduced (np.max, np.mean) over each
+    output cell."""
     h, w = grid.resized_shape
     padded = np.zeros(grid.padded_shape, np.float32)
-    padded[:h, :w] = cv2.resize(full, (w, h), interpolation=cv2.INTER_LINEAR)
+    padded[:h, :w] = cv2.resize(full, (w, h), interpolation=interpolation)
     s = grid.stride
     rows, cols = grid.output_shape
-    target = padded.reshape(rows, s, cols, s).max(axis=(1, 3))
-    return x.numpy(), target, grid.output_mask(valid_depth_mask(depth))
+    return reduce(padded.reshape(rows, s, cols, s), axis=(1, 3))
 
 
 GRASPNESS_MU = 0.8  # a label counts toward its point's graspness when in force closure at this friction or less
@@ -296,11 +301,5 @@ def graspness_sample(view, labels: GraspSet, object_grasps: dict, config: Heatma
     config = config if config is not None else HeatmapConfig()
     depth = np.asarray(view.depth, dtype=np.float32)
     grid = HeatmapGrid.for_image(depth.shape, config)
-    full = label_graspness(view, labels, object_grasps)
-    h, w = grid.resized_shape
-    padded = np.zeros(grid.padded_shape, np.float32)
-    padded[:h, :w] = cv2.resize(full, (w, h), interpolation=cv2.INTER_AREA)
-    s = grid.stride
-    rows, cols = grid.output_shape
-    target = padded.reshape(rows, s, cols, s).mean(axis=(1, 3))
+    target = _at_output(label_graspness(view, labels, object_grasps), grid, cv2.INTER_AREA, np.mean)
     return target, grid.output_mask(valid_depth_mask(depth))
