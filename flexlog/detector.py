@@ -26,7 +26,7 @@ from flexlog.decode import DecodeConfig, decode
 from flexlog.detection import Detection
 from flexlog.geometry import Intrinsics, check_depth, depth_to_points, project, valid_depth_mask
 from flexlog.grasp import GraspSet, nms, nms_checked
-from flexlog.gripper import GripperModel, PointChecker, collides_with_plane
+from flexlog.gripper import GripperModel, PointChecker, plane_depth_limit
 from flexlog.guidance import MASKABLE, Click, Graspness, GuidanceRequest, Heatmap, Uniform, select_centres
 from flexlog.heatmap_net import GRASPNESS_KIND, HeatmapNet, load_heatmap
 from flexlog.inputs import check_detect_inputs
@@ -74,6 +74,10 @@ class FlexLoGConfig:
     # do not count as something between the fingers.
     support_plane: bool = True
     plane_threshold: float = 0.006  # m: RANSAC inlier distance; points this close to the plane are "table"
+    # A grasp whose fingertips would reach below the support plane at its decoded depth closes as deep as clears
+    # the plane, but no shallower than this (m; shallower ones are dropped): a part thinner than the decoded depth
+    # lying flat is otherwise held only from the side (as the baseline picks the deepest depth that clears).
+    plane_min_depth: float = 0.01
     min_between: int = 10  # observed off-plane points between the fingers, at collision_stride spacing
     # Regions with fewer of their points off the support plane are not run through the network: a ball of table
     # holds nothing to grasp (its grasps would fail the content check above), and on the full uniform grid most
@@ -111,7 +115,7 @@ class FlexLoGConfig:
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"FlexLoGConfig.{name} must be an integer >= 0, got {value!r}")
         for name, low, high in (("nms_distance", 0.0, 0.5), ("nms_angle_deg", 0.0, 180.0),
-                                ("plane_threshold", 0.0, 0.1)):
+                                ("plane_threshold", 0.0, 0.1), ("plane_min_depth", 0.0, 0.05)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or not low < value <= high:
                 raise ValueError(f"FlexLoGConfig.{name} must be in ({low:g}, {high:g}], got {value!r}")
@@ -383,7 +387,10 @@ class FlexLoG:
         near = sparse[np.all((sparse >= lo) & (sparse <= hi), axis=1)]
         if plane is not None:
             normal, point = plane
-            grasps = grasps.take(np.nonzero(~collides_with_plane(grasps, point, normal, self.gripper))[0])
+            limit = plane_depth_limit(grasps, point, normal, self.gripper)
+            clear = np.flatnonzero(limit >= np.minimum(grasps.depth, cfg.plane_min_depth))
+            grasps = grasps.take(clear)
+            grasps.depth = np.minimum(grasps.depth, limit[clear])
             near = near[np.abs((near - point) @ normal) >= cfg.plane_threshold]
         free = np.zeros(len(grasps), dtype=bool)
         checked = np.zeros(len(grasps), dtype=bool)

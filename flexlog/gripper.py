@@ -138,6 +138,37 @@ def collides_with_plane(grasps: GraspSet, plane_point, plane_normal, gripper: Gr
     return np.any((lowest < clearance) & real, axis=1)
 
 
+def plane_depth_limit(grasps: GraspSet, plane_point, plane_normal, gripper: GripperModel | None = None,
+                      clearance: float = 0.0) -> np.ndarray:
+    """(K,) the deepest depth (m) at which no gripper box of each grasp reaches below the plane (as in
+    `collides_with_plane`, with the grasp's own width and height): inf where deepening never lowers a finger (the
+    approach does not descend), -inf where the palm, the tail or the fingers at depth 0 already reach below it.
+
+    Only the fingers' front faces move with the depth, and for d >= 0 a finger's lowest corner sinks by d times the
+    approach's downward component, so the limit is closed-form."""
+    n = np.asarray(plane_normal, dtype=np.float64).reshape(3)
+    norm = np.linalg.norm(n)
+    if not norm > 0:
+        raise ValueError(f"plane normal must be non-zero, got {plane_normal}")
+    n = n / norm
+    if len(grasps) == 0:
+        return np.zeros(0)
+    boxes = gripper_boxes(grasps.width, np.zeros(len(grasps)), grasps.height, gripper)  # at depth 0
+    centre_G, half = boxes.mean(axis=2), (boxes[:, :, 1] - boxes[:, :, 0]) / 2
+    n_G = np.einsum("kij,i->kj", grasps.R, n)
+    height_of_origin = (grasps.t - np.asarray(plane_point, dtype=np.float64).reshape(3)) @ n
+    lowest = height_of_origin[:, None] + np.einsum("kbj,kj->kb", centre_G, n_G) \
+        - np.einsum("kbj,kj->kb", half, np.abs(n_G))
+    # At depth 0 the fingers' front faces lie at x = 0: their boxes are real (length b) whenever back > 0.
+    real = np.all(half[:, :, 1:] > 0, axis=2) & ((half[:, :, 0] > 0) | (np.arange(4) < 2))
+    room = np.where(real, lowest - clearance, np.inf)
+    descent = np.maximum(-n_G[:, 0], 0.0)  # how fast a fingertip sinks per metre of depth
+    with np.errstate(divide="ignore", invalid="ignore"):
+        finger_limit = np.where(descent[:, None] > 0, room[:, :2] / descent[:, None], np.inf)
+    limit = finger_limit.min(axis=1)
+    return np.where(np.any(room < 0, axis=1), -np.inf, limit)
+
+
 def check_grasps(points: np.ndarray, grasps: GraspSet, gripper: GripperModel | None = None, min_between: int = 10,
                  between_margin: float = 0.0, chunk: int = _CHUNK) -> GripperCheck:
     """Collision and emptiness of K grasps against N points, both in the same frame F.

@@ -11,6 +11,7 @@ from flexlog.gripper import (
     collides_with_plane,
     gripper_boxes,
     gripper_mesh,
+    plane_depth_limit,
 )
 
 W, D = 0.04, 0.02  # the reference grasp: width 4 cm, depth 2 cm, height 2 cm, at the origin of G
@@ -176,6 +177,34 @@ def test_the_plane_test_is_exact_for_tilted_grasps():
         vertices = gripper_mesh(w, d, gripper=g).vertices @ R.T + t
         expected = vertices[:, 2].min() < 0
         assert collides_with_plane(_grasp(R, t, w, d), (0, 0, 0), (0, 0, 1), g)[0] == expected
+
+
+def test_the_plane_depth_limit_is_where_the_fingertips_meet_the_table():
+    # Top down with the grasp point 1.5 cm above the table: fingertips reach it at depth 1.5 cm.
+    assert plane_depth_limit(_top_down((0.0, 0.0, 0.015)), (0, 0, 0), (0, 0, 1))[0] == pytest.approx(0.015)
+    assert plane_depth_limit(_top_down((0.0, 0.0, 0.015)), (0, 0, 0), (0, 0, 1), clearance=0.005)[0] \
+        == pytest.approx(0.01)
+    # Approaching upwards never sinks a finger; a palm already in the table leaves no depth at all.
+    up = _grasp(Rotation.from_euler("y", -90, degrees=True).as_matrix(), (0.0, 0.0, 0.1))  # tail ends 7 cm below
+    np.testing.assert_allclose(up.R[0][:, 0], [0, 0, 1], atol=1e-12)
+    assert plane_depth_limit(up, (0, 0, 0), (0, 0, 1))[0] == np.inf
+    assert plane_depth_limit(_top_down((0.0, 0.0, -0.001)), (0, 0, 0), (0, 0, 1))[0] == -np.inf
+    assert plane_depth_limit(GraspSet.empty(), (0, 0, 0), (0, 0, 1)).shape == (0,)
+
+
+def test_the_plane_depth_limit_agrees_with_the_plane_test_at_every_depth():
+    rng = np.random.default_rng(7)
+    k = 500
+    R = Rotation.random(k, random_state=3).as_matrix()
+    t = np.column_stack([rng.uniform(-0.05, 0.05, (k, 2)), rng.uniform(0.0, 0.12, k)])
+    grasps = GraspSet(R, t, rng.uniform(0.01, 0.08, k), np.zeros(k), rng.uniform(0.005, 0.03, k), frame="W")
+    limit = plane_depth_limit(grasps, (0, 0, 0.01), (0, 0, 2.0))  # a raised plane, an unnormalised normal
+    assert np.isfinite(limit).sum() > 100 and (limit == np.inf).sum() > 100 and (limit == -np.inf).sum() > 100
+    for depth in (0.0, 0.005, 0.012, 0.02, 0.04):
+        grasps.depth[:] = depth
+        collides = collides_with_plane(grasps, (0, 0, 0.01), (0, 0, 1))
+        decided = ~np.isclose(limit, depth, atol=1e-9)
+        np.testing.assert_array_equal(collides[decided], (limit < depth)[decided])
 
 
 def test_gripper_mesh_matches_the_boxes():
