@@ -31,9 +31,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from experiments.pipeline import station_workspace, torch_threads
+from experiments.pipeline import station_workspace
 from flexlog.baselines.antipodal import AntipodalConfig, AntipodalDetector
 from flexlog.detector import SHIPPED_GRASPNESS, SHIPPED_HEATMAP, SHIPPED_LOG, FlexLoG
 from flexlog.evaluation import SceneObjects, evaluate_physical, evaluate_scene, scene_point_cloud, toap
@@ -52,7 +51,6 @@ class DetectorEntry:
     run: object  # callable(depth, intrinsics, guidance, X_WC, seed) -> Detection (a GraspDetector's detect)
     guidance: object  # default guidance for AP (None for target-only)
     toap: bool = True  # also run mask guidance for TOAP (off for a second guidance of the same detector)
-    torch_threads: int = 2  # torch's intra-op threads while this detector runs (experiments.pipeline.torch_threads)
     config: object = None  # the detector's config, whose `workspace` follows each scene's clutter region
 
 
@@ -108,12 +106,10 @@ def make_detectors(log_checkpoint: Path | None, heatmap_checkpoint: Path | None,
     flexlog.config.workspace = list(workspace or [])
     entries = []
     if "uniform" in detectors:
-        entries.append(DetectorEntry("FlexLoG-uniform", flexlog.detect, Uniform(),
-                                     torch_threads=torch_threads("uniform"), config=flexlog.config))
-    few = torch_threads("heatmap")  # K regions (and the TOAP mask's): the compiled kernels take the cores
+        entries.append(DetectorEntry("FlexLoG-uniform", flexlog.detect, Uniform(), config=flexlog.config))
     if "heatmap" in detectors and flexlog.heatmap_model is not None:
         entries.append(DetectorEntry("FlexLoG-heatmap", flexlog.detect, Heatmap(k=k_regions),
-                                     toap="uniform" not in detectors, torch_threads=few, config=flexlog.config))
+                                     toap="uniform" not in detectors, config=flexlog.config))
     if reference:
         config = dataclasses.replace(flexlog.config, runtime="torch", min_off_plane=0)
         plain = FlexLoG(flexlog.model, flexlog.heatmap_model, config)
@@ -129,13 +125,13 @@ def make_detectors(log_checkpoint: Path | None, heatmap_checkpoint: Path | None,
     for label, path in variants or []:
         variant = FlexLoG.from_checkpoint(path, heatmap, dataclasses.replace(flexlog.config))
         entries.append(DetectorEntry(f"FlexLoG-heatmap [{label}]", variant.detect, Heatmap(k=k_regions),
-                                     toap=False, torch_threads=few, config=variant.config))
+                                     toap=False, config=variant.config))
         weights += f"; [{label}] LoG weights {path} ({file_digest(path)})"
     for depth in decode_depths or []:
         config = dataclasses.replace(flexlog.config, decode=dataclasses.replace(flexlog.config.decode, depth=depth))
         variant = FlexLoG.from_checkpoint(log, heatmap, config)
         entries.append(DetectorEntry(f"FlexLoG-heatmap [depth {100 * depth:g} cm]", variant.detect,
-                                     Heatmap(k=k_regions), toap=False, torch_threads=few, config=variant.config))
+                                     Heatmap(k=k_regions), toap=False, config=variant.config))
     if "antipodal" in detectors:
         baseline = AntipodalDetector(AntipodalConfig(workspace=list(workspace or [])))
         entries.append(DetectorEntry("antipodal", baseline.detect, Uniform(), config=baseline.config))
@@ -234,7 +230,6 @@ def score_scene(detectors: list[DetectorEntry], split: str, seed: int, objects: 
         if d.config is not None:
             d.config.workspace = list(box)
         try:
-            torch.set_num_threads(d.torch_threads)
             start = time.perf_counter()
             detection = d.run(view.depth, intrinsics, d.guidance, view.X_WC, seed)
             seconds = time.perf_counter() - start
@@ -245,7 +240,6 @@ def score_scene(detectors: list[DetectorEntry], split: str, seed: int, objects: 
                      "physical": float(evaluate_physical(grasps, truth, cloud=cloud).ap), "toap": None,
                      "seconds": seconds, "stages": stages, "count": len(grasps)}
             if target is not None and d.toap:
-                torch.set_num_threads(torch_threads("mask"))
                 mask = Mask(view.label == target.label)
                 target_grasps = d.run(view.depth, intrinsics, mask, view.X_WC, seed).grasps.transformed(X_CW, "C")
                 entry["toap"] = float(toap(target_grasps, truth, target.label, cloud=cloud))

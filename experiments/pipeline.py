@@ -8,7 +8,6 @@ controller. It is also the documented example of composing the blocks in your ow
 """
 
 import dataclasses
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -96,16 +95,6 @@ def camera_footprint(scenario: Scenario) -> np.ndarray | None:
     if hits is None:
         return None
     return np.array([hits[:, 0].min(), hits[:, 0].max(), hits[:, 1].min(), hits[:, 1].max()])
-
-
-def torch_threads(guidance: str, workers: int = 1) -> int:
-    """Torch's intra-op threads for detection with `guidance` when `workers` processes share this machine's cores.
-
-    FlexLoG's compiled kernels (numba) use every core; a second pool of torch threads beside them slows a
-    48-region detection, while the full uniform grid's large batches gain from more threads
-    (docs/benchmarks.md, "Detection speed")."""
-    cores = max(1, (os.cpu_count() or 1) // max(1, workers))
-    return cores if guidance == "uniform" else 1
 
 
 def make_detector(config: PipelineConfig):

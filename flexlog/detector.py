@@ -74,10 +74,12 @@ class FlexLoGConfig:
     # do not count as something between the fingers.
     support_plane: bool = True
     plane_threshold: float = 0.006  # m: RANSAC inlier distance; points this close to the plane are "table"
-    # A grasp whose fingertips would reach below the support plane at its decoded depth closes as deep as clears
-    # the plane, but no shallower than this (m; shallower ones are dropped): a part thinner than the decoded depth
-    # lying flat is otherwise held only from the side (as the baseline picks the deepest depth that clears).
+    # A grasp whose fingertips would reach below the support plane at its decoded depth closes as deep as keeps
+    # them `plane_clearance` above it, but no shallower than `plane_min_depth` (shallower ones are dropped): a part
+    # thinner than the decoded depth lying flat is otherwise held only from the side (the baseline, too, takes
+    # the deepest depth that clears).
     plane_min_depth: float = 0.01
+    plane_clearance: float = 0.001
     min_between: int = 10  # observed off-plane points between the fingers, at collision_stride spacing
     # Regions with fewer of their points off the support plane are not run through the network: a ball of table
     # holds nothing to grasp (its grasps would fail the content check above), and on the full uniform grid most
@@ -115,7 +117,8 @@ class FlexLoGConfig:
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"FlexLoGConfig.{name} must be an integer >= 0, got {value!r}")
         for name, low, high in (("nms_distance", 0.0, 0.5), ("nms_angle_deg", 0.0, 180.0),
-                                ("plane_threshold", 0.0, 0.1), ("plane_min_depth", 0.0, 0.05)):
+                                ("plane_threshold", 0.0, 0.1), ("plane_min_depth", 0.0, 0.05),
+                                ("plane_clearance", -0.01, 0.02)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or not low < value <= high:
                 raise ValueError(f"FlexLoGConfig.{name} must be in ({low:g}, {high:g}], got {value!r}")
@@ -387,7 +390,7 @@ class FlexLoG:
         near = sparse[np.all((sparse >= lo) & (sparse <= hi), axis=1)]
         if plane is not None:
             normal, point = plane
-            limit = plane_depth_limit(grasps, point, normal, self.gripper)
+            limit = plane_depth_limit(grasps, point, normal, self.gripper, cfg.plane_clearance)
             clear = np.flatnonzero(limit >= np.minimum(grasps.depth, cfg.plane_min_depth))
             grasps = grasps.take(clear)
             grasps.depth = np.minimum(grasps.depth, limit[clear])

@@ -333,16 +333,6 @@ def test_a_click_scene_ends_when_nothing_is_left_to_click():
 
 
 
-def test_torch_threads_leave_the_cores_to_the_compiled_kernels_except_for_the_full_grid(monkeypatch):
-    from experiments import pipeline
-
-    monkeypatch.setattr(pipeline.os, "cpu_count", lambda: 8)
-    assert pipeline.torch_threads("heatmap") == 1
-    assert pipeline.torch_threads("uniform") == 8
-    assert pipeline.torch_threads("uniform", workers=3) == 2
-    assert pipeline.torch_threads("uniform", workers=16) == 1
-
-
 def test_the_scripted_user_clicks_only_objects_on_the_table_inside_the_workspace():
     from experiments.pipeline import station_workspace
     from station.scenario import load_scenario

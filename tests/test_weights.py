@@ -11,10 +11,12 @@ from experiments.benchmark_detection import check_held_out, scene_objects
 from experiments.pipeline import station_workspace
 from flexlog.anchors import initial_anchors
 from flexlog.checkpoint import load_checkpoint
+from flexlog.decode import grasp_depth
 from flexlog.detector import SHIPPED_HEATMAP, SHIPPED_LOG, FlexLoG
 from flexlog.evaluation import evaluate_scene, summarize
+from flexlog.geometry import Intrinsics
 from flexlog.gripper import collides_with_plane
-from flexlog.guidance import Heatmap, Mask
+from flexlog.guidance import Heatmap, Mask, Uniform
 from flexlog.heatmap_net import predict_heatmap
 from tests.rendered import rendered_view
 
@@ -67,6 +69,29 @@ def test_pretrained_detector_finds_good_grasps_on_a_rendered_scene():
     target = view.visible_objects()[0]
     target_grasps = detector.detect(view.depth, intrinsics, Mask(view.label == target.label), X_WC=view.X_WC).grasps
     assert len(target_grasps) >= 1
+
+
+def test_a_flat_part_thinner_than_the_decoded_depth_gets_shallower_grasps_that_clear_the_table():
+    """A bar 12 mm thick lying flat, seen from above: at the decoded depth (2 cm) every grasp on it would put its
+    fingertips into the table; the detector closes them as deep as keeps them 1 mm above the fitted plane."""
+    intrinsics = Intrinsics(424, 240, 300.0, 300.0, 211.5, 119.5)
+    depth = np.full(intrinsics.shape, 0.8, dtype=np.float32)
+    top = 0.8 - 0.012
+    half_width, half_length = 0.0125 * 300 / top, 0.06 * 300 / top  # 25 x 120 mm, in pixels at its top
+    depth[int(119.5 - half_width):int(119.5 + half_width) + 1, int(211.5 - half_length):int(211.5 + half_length) + 1] \
+        = top
+    X_WC = np.diag([1.0, -1.0, -1.0, 1.0])  # straight down from 0.8 m onto the table at z = 0
+    X_WC[:3, 3] = [0.5, 0.0, 0.8]
+    detector = FlexLoG.pretrained()
+    grasps = detector.detect(depth, intrinsics, Uniform(grid_px=12), X_WC=X_WC).grasps
+    assert len(grasps) >= 3
+    decoded = grasp_depth(detector.model.config, detector.config.decode)
+    assert np.all(grasps.depth >= detector.config.plane_min_depth - 1e-9) and np.all(grasps.depth < decoded)
+    assert not collides_with_plane(grasps, [0, 0, 0], [0, 0, 1], clearance=0.0005).any()
+    assert np.all(np.abs(grasps.t[:, 1]) < 0.07) and np.all(grasps.t[:, 2] < 0.02)  # on the bar
+    # Without the shallower depth (a minimum beyond the decoded depth) nothing on the bar clears the table.
+    detector.config.plane_min_depth = 0.05
+    assert len(detector.detect(depth, intrinsics, Uniform(grid_px=12), X_WC=X_WC).grasps) == 0
 
 
 def test_benchmark_cli_rejects_a_bad_ablation_and_an_empty_run(capsys):

@@ -129,11 +129,6 @@ def _worker(args) -> list[dict]:
     config_text, job, out, replay, workers, parent = args
     config = config_from_text(config_text)
     results = Path(out) / "results.jsonl"
-    import torch
-
-    from experiments.pipeline import torch_threads
-
-    torch.set_num_threads(torch_threads(config.detector.guidance, workers))
     if workers > 1 and not config.detector.flexlog.threads:  # the workers share the cores
         config.detector.flexlog.threads = max(1, (os.cpu_count() or 1) // workers)
     try:
@@ -228,11 +223,6 @@ def _run_locked(config, out: Path, workers, resume, ray_address, show_progress, 
         if ray_address:
             _run_ray(config, todo, out, ray_address, results, tally)
         elif workers <= 1:
-            import torch
-
-            from experiments.pipeline import torch_threads
-
-            torch.set_num_threads(torch_threads(config.detector.guidance))
             for job in todo:
                 run_scene(config, job, out, emit=lambda r: (_append(results, r), tally(r)))
         else:
@@ -264,12 +254,7 @@ def _run_ray(config, jobs, out: Path, address: str, results: Path, tally) -> Non
     def remote_scene(job):
         import tempfile
 
-        import torch
-
-        from experiments.pipeline import torch_threads
-
         cfg = config_from_text(text)
-        torch.set_num_threads(torch_threads(cfg.detector.guidance, workers=os.cpu_count() or 1))  # one core per task
         cfg.detector.flexlog.threads = cfg.detector.flexlog.threads or 1
         with tempfile.TemporaryDirectory() as tmp:  # the node writes locally; records and files come back
             records = run_scene(cfg, job, Path(tmp), use_meshcat=cfg.replay)
