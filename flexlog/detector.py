@@ -70,8 +70,8 @@ class FlexLoGConfig:
     # and palm would go where the camera cannot see (180: keep all).
     max_approach_deg: float = 180.0
     # The support plane (the table): the dominant plane of the observed cloud (RANSAC). Grasps whose gripper
-    # boxes reach below it are dropped (the cloud cannot show the table hidden under an object), and its points
-    # do not count as something between the fingers.
+    # boxes reach below it are made shallower or dropped (below; the cloud cannot show the table hidden under an
+    # object), and its points do not count as something between the fingers.
     support_plane: bool = True
     plane_threshold: float = 0.006  # m: RANSAC inlier distance; points this close to the plane are "table"
     # A grasp whose fingertips would reach below the support plane at its decoded depth closes as deep as keeps
@@ -247,7 +247,7 @@ class FlexLoG:
         """Torch's intra-op threads during a detection. Under ONNX Runtime torch only runs small tensor ops: 1.
         Under torch, the full uniform grid's large batches gain from every core, while a few dozen regions run
         faster on one thread beside the compiled kernels' pool (docs/benchmarks.md, "Detection speed")."""
-        if self.runtime == "onnx" or not isinstance(guidance, Uniform):
+        if self._runners_for[0] == "onnx" or not isinstance(guidance, Uniform):  # detect built the runners
             return 1
         return self.config.threads or available_cores()
 
@@ -297,7 +297,7 @@ class FlexLoG:
         if cfg.workspace and X_WC is not None and isinstance(guidance, MASKABLE):  # the budget goes inside it
             allowed = valid_depth_mask(depth)  # depth_to_points lists these pixels in row-major order
             allowed[allowed] = _in_workspace(points_C, X_WC, cfg.workspace)  # a mask write, not a scatter
-        log_model, heatmap_model, graspness_model = self.runners()
+        log_model, heatmap_model, graspness_model = self._runners  # built by detect
         centres = select_centres(guidance, depth, intrinsics, heatmap_model=heatmap_model,
                                  graspness_model=graspness_model,
                                  max_centres=max_centres, seed=seed, rgb=rgb, allowed=allowed, plane=plane)
