@@ -26,10 +26,9 @@ heatmap:
   weight_decay: 0.0001
   focal_gamma: 2.0
   flip: true
-# The graspness network: the heatmap network's settings; trained on the first 200 scenes of data.yaml (their
-# shards hold graspness_target), so 30 epochs give about the heatmap's number of steps.
+# The graspness network: the heatmap network's settings and epochs, on the same 600 scenes.
 graspness:
-  epochs: 30
+  epochs: 12
   batch_size: 16
   lr: 0.002
   weight_decay: 0.0001
