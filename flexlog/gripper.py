@@ -116,24 +116,35 @@ def gripper_mesh(width: float, depth: float, height: float = DEFAULT_HEIGHT,
     return trimesh.util.concatenate(parts)
 
 
+def _unit_normal(plane_normal) -> np.ndarray:
+    n = np.asarray(plane_normal, dtype=np.float64).reshape(3)
+    norm = np.linalg.norm(n)
+    if not norm > 0:
+        raise ValueError(f"plane normal must be non-zero, got {plane_normal}")
+    return n / norm
+
+
+def _lowest_corners(grasps: GraspSet, plane_point, n: np.ndarray, depth: np.ndarray, gripper: GripperModel | None):
+    """The signed height above the plane (through `plane_point`, unit normal `n`) of each gripper box's lowest
+    corner at `depth`, (K, 4); the boxes' half extents in G, (K, 4, 3); and the normal in each grasp frame, (K, 3)."""
+    boxes = gripper_boxes(grasps.width, depth, grasps.height, gripper)  # (K, 4, 2, 3)
+    centre_G, half = boxes.mean(axis=2), (boxes[:, :, 1] - boxes[:, :, 0]) / 2
+    n_G = np.einsum("kij,i->kj", grasps.R, n)
+    height_of_origin = (grasps.t - np.asarray(plane_point, dtype=np.float64).reshape(3)) @ n
+    lowest = height_of_origin[:, None] + np.einsum("kbj,kj->kb", centre_G, n_G) \
+        - np.einsum("kbj,kj->kb", half, np.abs(n_G))
+    return lowest, half, n_G
+
+
 def collides_with_plane(grasps: GraspSet, plane_point, plane_normal, gripper: GripperModel | None = None,
                         clearance: float = 0.0) -> np.ndarray:
     """(K,) bool: some gripper box (fingers, palm, tail) reaches below the plane through `plane_point` with normal
     `plane_normal` (pointing to the free side, e.g. up from a table top), i.e. a box's lowest corner has a signed
     distance < `clearance`. Exact for the boxes (an infinitely thick table); same frame as the grasps."""
-    n = np.asarray(plane_normal, dtype=np.float64).reshape(3)
-    norm = np.linalg.norm(n)
-    if not norm > 0:
-        raise ValueError(f"plane normal must be non-zero, got {plane_normal}")
-    n = n / norm
+    n = _unit_normal(plane_normal)
     if len(grasps) == 0:
         return np.zeros(0, dtype=bool)
-    boxes = gripper_boxes(grasps.width, grasps.depth, grasps.height, gripper)  # (K, 4, 2, 3)
-    centre_G, half = boxes.mean(axis=2), (boxes[:, :, 1] - boxes[:, :, 0]) / 2
-    n_G = np.einsum("kij,i->kj", grasps.R, n)  # the normal in each grasp frame
-    height_of_origin = (grasps.t - np.asarray(plane_point, dtype=np.float64).reshape(3)) @ n
-    lowest = height_of_origin[:, None] + np.einsum("kbj,kj->kb", centre_G, n_G) \
-        - np.einsum("kbj,kj->kb", half, np.abs(n_G))
+    lowest, half, _ = _lowest_corners(grasps, plane_point, n, grasps.depth, gripper)
     real = np.all(half > 0, axis=2)  # skips a zero-length tail (and zero-width fingers or palm)
     return np.any((lowest < clearance) & real, axis=1)
 
@@ -146,20 +157,11 @@ def plane_depth_limit(grasps: GraspSet, plane_point, plane_normal, gripper: Grip
 
     Only the fingers' front faces move with the depth, and for d >= 0 a finger's lowest corner sinks by d times the
     approach's downward component, so the limit is closed-form."""
-    n = np.asarray(plane_normal, dtype=np.float64).reshape(3)
-    norm = np.linalg.norm(n)
-    if not norm > 0:
-        raise ValueError(f"plane normal must be non-zero, got {plane_normal}")
-    n = n / norm
+    n = _unit_normal(plane_normal)
     if len(grasps) == 0:
         return np.zeros(0)
-    boxes = gripper_boxes(grasps.width, np.zeros(len(grasps)), grasps.height, gripper)  # at depth 0
-    centre_G, half = boxes.mean(axis=2), (boxes[:, :, 1] - boxes[:, :, 0]) / 2
-    n_G = np.einsum("kij,i->kj", grasps.R, n)
-    height_of_origin = (grasps.t - np.asarray(plane_point, dtype=np.float64).reshape(3)) @ n
-    lowest = height_of_origin[:, None] + np.einsum("kbj,kj->kb", centre_G, n_G) \
-        - np.einsum("kbj,kj->kb", half, np.abs(n_G))
-    # At depth 0 the fingers' front faces lie at x = 0: their boxes are real (length b) whenever back > 0.
+    lowest, half, n_G = _lowest_corners(grasps, plane_point, n, np.zeros(len(grasps)), gripper)  # at depth 0
+    # At depth 0 the fingers' front faces lie at x = 0: they count even where their length (back) is zero.
     real = np.all(half[:, :, 1:] > 0, axis=2) & ((half[:, :, 0] > 0) | (np.arange(4) < 2))
     room = np.where(real, lowest - clearance, np.inf)
     descent = np.maximum(-n_G[:, 0], 0.0)  # how fast a fingertip sinks per metre of depth
