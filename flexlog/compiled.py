@@ -81,20 +81,53 @@ def _row_distances(x, y, z, qx, qy, qz, out):
         out[j] = dx * dx + dy * dy + dz * dz
 
 
+@njit(cache=True, fastmath=True, boundscheck=False, inline="always")
+def _select_k_bounded(row, k, vals, idx, mins, cand_v, cand_i):
+    """`_select_k` (the same indices in the same order) for a row of n >= 4k entries with fewer branches: the
+    largest of the minima of k interleaved groups (entries j = g mod k) bounds the k-th smallest entry from above
+    (each group holds an entry at most that large), so the insertion runs over the entries within that bound
+    only, a few times k of them, which a branch-free pass gathers. mins: (k,), cand_v, cand_i: (n,) scratch."""
+    n = row.shape[0]
+    rows = n // k
+    mins[:] = row[:k]
+    for q in range(1, rows):  # column minima of the (rows, k) view: vectorised
+        base = q * k
+        for g in range(k):
+            mins[g] = min(mins[g], row[base + g])
+    for j in range(rows * k, n):
+        mins[j - rows * k] = min(mins[j - rows * k], row[j])
+    bound = mins.max()
+    c = 0
+    for j in range(n):  # the candidates in index order, so that ties resolve as in `_select_k`
+        cand_v[c] = row[j]
+        cand_i[c] = j
+        c += row[j] <= bound
+    _select_k(cand_v[:c], k, vals, idx)
+    for q in range(k):
+        idx[q] = cand_i[idx[q]]
+
+
 @njit(cache=True, parallel=True, boundscheck=False)
 def _nearest_first(x, y, z, m, n, k):
     """(R, m, k) int64: for each of the first m points of each set, the indices (in no particular order) of its k
     nearest among the set's first n points, itself included. x, y, z: (R, >= n) float32 coordinates."""
     R = x.shape[0]
     out = np.empty((R, m, k), dtype=np.int64)
+    bounded = n >= 4 * k  # the branch-light selection pays where the row is several times longer than k
     for r in prange(R):
         d = np.empty(n, dtype=np.float32)
         vals = np.empty(k, dtype=np.float32)
         idx = np.empty(k, dtype=np.int64)
+        mins = np.empty(k, dtype=np.float32)
+        cand_v = np.empty(n, dtype=np.float32)
+        cand_i = np.empty(n, dtype=np.int64)
         xr, yr, zr = x[r, :n], y[r, :n], z[r, :n]
         for i in range(m):
             _row_distances(xr, yr, zr, xr[i], yr[i], zr[i], d)
-            _select_k(d, k, vals, idx)
+            if bounded:
+                _select_k_bounded(d, k, vals, idx, mins, cand_v, cand_i)
+            else:
+                _select_k(d, k, vals, idx)
             out[r, i, :] = idx
     return out
 

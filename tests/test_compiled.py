@@ -50,6 +50,26 @@ def test_nearest_first_finds_the_k_nearest_of_each_leading_point_lower_index_on_
 
 
 @needs_numba
+def test_nearest_first_takes_the_lower_index_among_ties_on_rows_long_and_short():
+    # Rows of n >= 4k take the bounded selection, shorter ones the plain insertion: both must give the k smallest
+    # by (distance, index), ascending, on the sets a region holds: scattered points, a region's cyclic repeats
+    # (many equal distances) and a grid (ties everywhere).
+    rng = np.random.default_rng(3)
+    grid = np.stack(np.meshgrid(*(np.arange(8),) * 3), -1).reshape(-1, 3).astype(np.float32)
+    sets = np.stack([rng.normal(0.0, 1.0, (512, 3)).astype(np.float32),
+                     rng.normal(0.0, 1.0, (40, 3)).astype(np.float32)[np.arange(512) % 40],
+                     grid[rng.permutation(512)]])
+    for m, n, k in ((128, 512, 16), (32, 128, 16), (8, 32, 16), (16, 70, 16)):
+        idx = compiled.nearest_first(sets, m, n, k)
+        for r in range(len(sets)):
+            x = sets[r, :n]
+            for i in range(m):
+                d = ((x - x[i]) ** 2).sum(-1, dtype=np.float32)
+                expected = np.lexsort((np.arange(n), d))[:k]
+                assert idx[r, i].tolist() == expected.tolist(), (m, n, r, i)
+
+
+@needs_numba
 @pytest.mark.parametrize("overflow", ["first", "random"])
 def test_ball_query_matches_the_plain_path_on_scattered_and_image_ordered_clouds(plain, overflow):
     from flexlog.geometry import Intrinsics, depth_to_points
