@@ -146,7 +146,7 @@ def group_pool(f: np.ndarray, g: np.ndarray, neighbours: np.ndarray, eps: float)
     """(g_max (K, m, C) float32, sigma (K,) float32) for f (K, n, c), g (K, n, C) float32 and neighbours (K, m, k)
     int64: g_max[b, i] = the max over j of g[b, neighbours[b, i, j]] (PointMLP's max-pool over the grouped
     neighbours, without the (K, m, k, C) copy), and sigma[b] = the unbiased std over all (i, j, channel) of
-    f[b, neighbours[b, i, j]] - f[b, i], plus eps (`flexlog.model._grouped_std`, here summed directly in float64)."""
+    f[b, neighbours[b, i, j]] - f[b, i], plus eps (`flexlog.model._grouped_std`'s identity, here in float64)."""
     with _LOCK:
         return _group_pool(f, g, neighbours, np.float64(eps))
 
@@ -154,13 +154,28 @@ def group_pool(f: np.ndarray, g: np.ndarray, neighbours: np.ndarray, eps: float)
 @njit(cache=True, parallel=True, boundscheck=False)
 def _group_pool(f, g, neighbours, eps):
     K, m, k = neighbours.shape
-    c, C = f.shape[2], g.shape[2]
+    n, c, C = f.shape[1], f.shape[2], g.shape[2]
     g_max = np.empty((K, m, C), dtype=np.float32)
     sigma = np.empty(K, dtype=np.float32)
     for b in prange(K):
-        # Per-channel sums: the channel loop vectorises (one running scalar would chain every addition).
-        total = np.zeros(c, dtype=np.float64)
-        squares = np.zeros(c, dtype=np.float64)
+        # The spread from sum |f_j - f_i|^2 = sum (|f_j|^2 + |f_i|^2) - 2 <f_i, sum_j f_j> and the plain sums
+        # of the entries: per neighbour one vectorised addition of its row instead of a difference, a square and
+        # two sums per entry. All in float64.
+        fb = f[b]
+        squares = np.empty(n, dtype=np.float64)
+        totals = np.empty(n, dtype=np.float64)
+        for p in range(n):
+            sq = 0.0
+            tot = 0.0
+            for q in range(c):
+                v = np.float64(fb[p, q])
+                sq += v * v
+                tot += v
+            squares[p] = sq
+            totals[p] = tot
+        neighbour_sum = np.empty(c, dtype=np.float64)
+        sum_sq = 0.0
+        sum_d = 0.0
         for i in range(m):
             row = g_max[b, i]
             row[:] = g[b, neighbours[b, i, 0]]
@@ -169,15 +184,21 @@ def _group_pool(f, g, neighbours, eps):
                 for q in range(C):
                     if src[q] > row[q]:
                         row[q] = src[q]
-            centre = f[b, i]
+            neighbour_sum[:] = 0.0
             for j in range(k):
-                other = f[b, neighbours[b, i, j]]
+                p = neighbours[b, i, j]
+                other = fb[p]
                 for q in range(c):
-                    d = np.float64(other[q]) - np.float64(centre[q])
-                    total[q] += d
-                    squares[q] += d * d
+                    neighbour_sum[q] += other[q]
+                sum_sq += squares[p]
+                sum_d += totals[p]
+            dot = 0.0
+            for q in range(c):
+                dot += neighbour_sum[q] * fb[i, q]
+            sum_sq += k * squares[i] - 2.0 * dot
+            sum_d -= k * totals[i]
         count = m * k * c
-        var = (squares.sum() - total.sum() ** 2 / count) / max(count - 1, 1)
+        var = (sum_sq - sum_d * sum_d / count) / max(count - 1, 1)
         sigma[b] = np.sqrt(max(var, 0.0) + 1e-12) + eps
     return g_max, sigma
 
