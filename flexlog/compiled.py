@@ -1,7 +1,7 @@
 """Compiled CPU kernels (numba) for the hot loops: the depth image's back-projection and workspace mask, the heatmap
 guidance's per-cell peaks, the thinning of the cloud, the ball query of the regions and its row ranges, the
 farthest point sampling of the regions, the k nearest neighbours and the neighbour max-pool and spread of the
-Local Grasp model, and the gripper-box point counts of `flexlog.gripper.check_grasps`.
+Local Grasp model, the gripper-box point counts of `flexlog.gripper.check_grasps`, and the greedy NMS walk.
 
 The optional fast backend of `flexlog.pointops` and `flexlog.gripper` (every point op keeps its plain
 torch / numpy path, and these kernels give the same results). `AVAILABLE` is False when numba cannot be imported
@@ -407,6 +407,51 @@ def in_box(points: np.ndarray, R: np.ndarray, t: np.ndarray, lo: np.ndarray, hi:
 
 
 # ----------------------------------------------------------------------------------------------------------------
+# The greedy NMS walk
+
+
+@njit(cache=True, boundscheck=False)
+def _nms_walk(t, R, alive, decision, kept, n_kept, j, k, d2, trace_min):
+    N = t.shape[0]
+    while j < N and n_kept < k:
+        if not alive[j] or decision[j] == 0:
+            j += 1
+            continue
+        if decision[j] < 0:
+            break
+        kept[n_kept] = j
+        n_kept += 1
+        for q in range(j + 1, N):
+            if not alive[q]:
+                continue
+            dx, dy, dz = t[q, 0] - t[j, 0], t[q, 1] - t[j, 1], t[q, 2] - t[j, 2]
+            if dx * dx + dy * dy + dz * dz >= d2:
+                continue
+            # trace(R_j^T R_q) and the same with R_q's jaws swapped (R_q Rx(pi): its y and z columns negated)
+            first = R[q, 0, 0] * R[j, 0, 0] + R[q, 1, 0] * R[j, 1, 0] + R[q, 2, 0] * R[j, 2, 0]
+            rest = 0.0
+            for a in range(3):
+                rest += R[q, a, 1] * R[j, a, 1] + R[q, a, 2] * R[j, a, 2]
+            if first + rest > trace_min or first - rest > trace_min:
+                alive[q] = False
+        j += 1
+    return j, n_kept
+
+
+def nms_walk(t: np.ndarray, R: np.ndarray, alive: np.ndarray, decision: np.ndarray, kept: np.ndarray, n_kept: int,
+             j: int, k: int, distance: float, angle: float) -> tuple[int, int]:
+    """Greedy NMS over grasps sorted by score (t (N, 3), R (N, 3, 3) float64) from grasp j on, until k are kept or
+    the walk meets a grasp still alive whose check is undecided (decision[j] -1; 0 fails, 1 passes). A kept grasp
+    is appended to kept[n_kept:] and turns `alive` off for the later ones within `distance` whose rotation, the
+    jaw swap included, is within `angle` (rad): the angle test of `grasp.rotation_angle_between` as a trace bound.
+    Returns (the grasp it stopped at, or N; the number kept). alive and kept change in place."""
+    with _LOCK:
+        j, n = _nms_walk(t, R, alive, decision, kept, int(n_kept), int(j), int(k), float(distance) ** 2,
+                         2.0 * np.cos(float(angle)) + 1.0)
+    return int(j), int(n)
+
+
+# ----------------------------------------------------------------------------------------------------------------
 # Heatmap peaks
 
 
@@ -591,6 +636,8 @@ def warm_up() -> None:
         depth.flags.writeable = writeable
         backproject_valid(depth, np.zeros(1, np.float32), np.zeros(1, np.float32), np.ones(1, np.int64))
     in_box(np.zeros((1, 3), np.float32), np.eye(3), np.zeros(3), -np.ones(3), np.ones(3))
+    nms_walk(np.zeros((1, 3)), np.eye(3)[None], np.ones(1, np.bool_), np.ones(1, np.int8), np.zeros(1, np.int64), 0,
+             0, 1, 0.03, 0.5)
     take_below(np.zeros((1, 3), np.float32), np.zeros(1, np.float32), 1.0, np.zeros((1, 3), np.float32))
     one_index = np.zeros(1, np.int64)
     ball_query(np.zeros((1, 3), np.float32), np.zeros((1, 3)), 1.0, 1, True, 13.0, one_index, one_index + 1,

@@ -387,7 +387,7 @@ class FlexLoG:
         # extent (an exact superset, and most of the cloud is table far from the grasps).
         reach = _gripper_reach(self.gripper, grasps)
         lo, hi = grasps.t.min(axis=0) - reach, grasps.t.max(axis=0) + reach
-        near = sparse[np.all((sparse >= lo) & (sparse <= hi), axis=1)]
+        near = sparse[_in_box(sparse, lo, hi)]
         if plane is not None:
             normal, point = plane
             limit = plane_depth_limit(grasps, point, normal, self.gripper, cfg.plane_clearance)
@@ -395,25 +395,21 @@ class FlexLoG:
             grasps = grasps.take(clear)
             grasps.depth = np.minimum(grasps.depth, limit[clear])
             near = near[np.abs((near - point) @ normal) >= cfg.plane_threshold]
-        free = np.zeros(len(grasps), dtype=bool)
-        checked = np.zeros(len(grasps), dtype=bool)
+        decisions = np.full(len(grasps), -1, dtype=np.int8)  # of the score-sorted grasps nms_checked walks
         checker = PointChecker(near, self.gripper)
         seconds = time.perf_counter() - tic
 
         def keep(sorted_grasps: GraspSet, j: int, alive: np.ndarray) -> bool:
             nonlocal seconds
-            if not checked[j]:
-                start = time.perf_counter()
-                # The next check_block grasps still alive from j on: the ones NMS already suppressed are never
-                # needed.
-                block = j + np.flatnonzero(alive[j:] & ~checked[j:])[:cfg.check_block]
-                check = checker.check(sorted_grasps.take(block), min_between=cfg.min_between)
-                free[block] = ~check.collides & ~check.empty
-                checked[block] = True
-                seconds += time.perf_counter() - start
-            return bool(free[j])
+            start = time.perf_counter()
+            # The next check_block grasps still alive from j on: the ones NMS already suppressed are never needed.
+            block = j + np.flatnonzero(alive[j:] & (decisions[j:] < 0))[:cfg.check_block]
+            check = checker.check(sorted_grasps.take(block), min_between=cfg.min_between)
+            decisions[block] = ~check.collides & ~check.empty
+            seconds += time.perf_counter() - start
+            return bool(decisions[j])
 
-        kept = nms_checked(grasps, cfg.nms_distance, np.deg2rad(cfg.nms_angle_deg), cfg.max_grasps, keep)
+        kept = nms_checked(grasps, cfg.nms_distance, np.deg2rad(cfg.nms_angle_deg), cfg.max_grasps, keep, decisions)
         return kept, seconds
 
 
@@ -435,6 +431,13 @@ def _stride_mask(pixels: np.ndarray, s: int) -> np.ndarray:
     if s & (s - 1) == 0:  # a power of two: a bit test, cheaper than %
         return ((pixels[:, 0] | pixels[:, 1]) & (s - 1)) == 0
     return (pixels[:, 0] % s == 0) & (pixels[:, 1] % s == 0)
+
+
+def _in_box(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(N,) bool: the points (N, 3) inside the axis-aligned box [lo, hi]."""
+    if compiled.enabled():
+        return compiled.in_box(points, np.eye(3), np.zeros(3), lo, hi)
+    return np.all((points >= lo) & (points <= hi), axis=1)
 
 
 def _in_workspace(points_C: np.ndarray, X_WC: np.ndarray, box: list[float]) -> np.ndarray:

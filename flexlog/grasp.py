@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from flexlog import compiled
+
 GRASPNET_ROW_SIZE = 17
 DEFAULT_HEIGHT = 0.02  # finger height (m), GraspNet's gripper model
 MAX_WIDTH = 0.10  # GraspNet clips widths to this in evaluation
@@ -242,7 +244,8 @@ def nms(grasps: GraspSet, distance: float = 0.03, angle: float = np.deg2rad(30.0
     return np.asarray(keep, dtype=np.int64)
 
 
-def nms_checked(grasps: GraspSet, distance: float, angle: float, k: int, keep_fn) -> GraspSet:
+def nms_checked(grasps: GraspSet, distance: float, angle: float, k: int, keep_fn,
+                decisions: np.ndarray | None = None) -> GraspSet:
     """The first k grasps of `nms` applied to the grasps that pass `keep_fn(grasps, index, alive) -> bool` (an
     expensive check such as a collision test), sorted by score, computed without running `keep_fn` on every grasp.
 
@@ -252,15 +255,35 @@ def nms_checked(grasps: GraspSet, distance: float, angle: float, k: int, keep_fn
     score-sorted set it is called with); one that fails it is dropped and suppresses nothing, exactly as if it had
     been filtered out first. `alive` ((N,) bool, read only) marks the grasps no kept one suppresses so far: a
     `keep_fn` that checks a block of grasps at once takes its block among them (a suppressed one is never asked
-    about)."""
+    about), and with `decisions` ((N,) int8 of the sorted grasps, -1 where undecided, filled with -1 when None)
+    it writes the block's outcomes there (1 passes, 0 fails): the walk then goes past them without calling it."""
     grasps = grasps.sorted()
-    alive = np.ones(len(grasps), dtype=bool)
+    n = len(grasps)
+    alive = np.ones(n, dtype=bool)
+    if decisions is None:
+        decisions = np.full(n, -1, dtype=np.int8)
+    elif decisions.shape != (n,) or decisions.dtype != np.int8:
+        raise ValueError(f"nms_checked: decisions must be ({n},) int8, got {decisions.shape} {decisions.dtype}")
+    if compiled.enabled():
+        t, R = np.ascontiguousarray(grasps.t, dtype=np.float64), np.ascontiguousarray(grasps.R, dtype=np.float64)
+        kept_at = np.zeros(min(k, n), dtype=np.int64)
+        j, count = 0, 0
+        while True:
+            j, count = compiled.nms_walk(t, R, alive, decisions, kept_at, count, j, k, distance, angle)
+            if j >= n or count >= k:
+                break
+            decisions[j] = 1 if keep_fn(grasps, j, alive) else 0
+        return grasps.take(kept_at[:count])
     kept: list[int] = []
-    for j in range(len(grasps)):
+    for j in range(n):
         if len(kept) >= k:
             break
-        if not alive[j] or not keep_fn(grasps, j, alive):
+        if not alive[j] or decisions[j] == 0:
             continue
+        if decisions[j] < 0:
+            decisions[j] = 1 if keep_fn(grasps, j, alive) else 0
+            if not decisions[j]:
+                continue
         kept.append(j)
         rest = np.flatnonzero(alive[j + 1:]) + j + 1
         near = rest[np.linalg.norm(grasps.t[rest] - grasps.t[j], axis=1) < distance]

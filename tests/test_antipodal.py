@@ -118,14 +118,19 @@ def test_cubes_close_together_give_collision_free_grasps(detector):
     assert np.all(grasps.width < 0.06)
 
 
+def _clustered_grasps(rng, n: int, clusters: int, angle_noise: float) -> GraspSet:
+    """n grasps in clusters of nearby, similar ones, so that NMS has work to do; region_id = index."""
+    base = rng.integers(0, clusters, n)
+    centres = rng.uniform(-0.1, 0.1, (clusters, 3))[base] + rng.normal(0, 0.01, (n, 3))
+    angles = rng.uniform(-1.0, 1.0, (clusters, 3))[base] + rng.normal(0, angle_noise, (n, 3))
+    return GraspSet(rotation_from_angles(*angles.T), centres, np.full(n, 0.05), np.full(n, 0.02),
+                    score=rng.random(n), region_id=np.arange(n))
+
+
 def test_lazy_collision_check_matches_filter_then_nms():
     rng = np.random.default_rng(0)
     n = 400
-    base = rng.integers(0, 25, n)  # clusters of nearby, similar grasps so that NMS has work to do
-    centres = rng.uniform(-0.1, 0.1, (25, 3))[base] + rng.normal(0, 0.01, (n, 3))
-    angles = rng.uniform(-1.0, 1.0, (25, 3))[base] + rng.normal(0, 0.2, (n, 3))
-    grasps = GraspSet(rotation_from_angles(*angles.T), centres, np.full(n, 0.05), np.full(n, 0.02),
-                      score=rng.random(n), region_id=np.arange(n))
+    grasps = _clustered_grasps(rng, n, 25, 0.2)
     passes = rng.random(n) > 0.4
     checked = []
 
@@ -141,6 +146,37 @@ def test_lazy_collision_check_matches_filter_then_nms():
         expected = filtered.take(nms(filtered, 0.03, np.deg2rad(30.0))[:k])
         np.testing.assert_array_equal(got.region_id, expected.region_id)
         assert len(checked) < n  # the suppressed ones were never checked
+
+
+@pytest.mark.parametrize("compiled_walk", [True, False])
+def test_lazy_check_with_block_decisions_matches_the_per_grasp_walk(monkeypatch, compiled_walk):
+    from flexlog import compiled
+
+    if compiled_walk and not compiled.enabled():
+        pytest.skip("numba is not installed")
+    monkeypatch.setattr(compiled, "AVAILABLE", compiled_walk)
+    rng = np.random.default_rng(1)
+    n = 500
+    grasps = _clustered_grasps(rng, n, 30, 0.3)
+    passes = rng.random(n) > 0.3
+    calls = []
+
+    def block_fn(g, j, alive):  # decides the next 16 alive, undecided grasps at once
+        block = j + np.flatnonzero(alive[j:] & (decisions[j:] < 0))[:16]
+        decisions[block] = passes[g.region_id[block]]
+        calls.append(j)
+        return bool(decisions[j])
+
+    filtered = grasps.take(np.flatnonzero(passes))
+    for k in (1, 7, 100, 1000):
+        decisions = np.full(n, -1, dtype=np.int8)
+        calls.clear()
+        got = nms_checked(grasps, 0.03, np.deg2rad(30.0), k, block_fn, decisions)
+        expected = filtered.take(nms(filtered, 0.03, np.deg2rad(30.0))[:k])
+        np.testing.assert_array_equal(got.region_id, expected.region_id)
+        assert len(calls) <= -(-n // 16)  # once per block at most
+    with pytest.raises(ValueError, match="decisions must be"):
+        nms_checked(grasps, 0.03, 0.5, 5, block_fn, np.zeros(n, dtype=bool))
 
 
 def test_approach_comes_from_the_camera_side(cube_scene):
