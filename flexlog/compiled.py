@@ -370,6 +370,65 @@ def _backproject_valid(depth, x_factor, y_factor, offsets, points, pixels):
                 at += 1
 
 
+@njit(cache=True, boundscheck=False)
+def _cloud_views(depth, x_factor, y_factor, hash_values, threshold, stride, R, t, lo, hi, boxed, thinned, sparse,
+                 allowed):
+    H, W = depth.shape
+    i = 0
+    n_thin = 0
+    n_sparse = 0
+    for v in range(H):
+        on_row = v % stride == 0
+        for u in range(W):
+            z = depth[v, u]
+            if not (np.isfinite(z) and z > 0):
+                continue
+            x = x_factor[u] * z
+            y = y_factor[v] * z
+            if hash_values[i] < threshold:
+                thinned[n_thin, 0] = x
+                thinned[n_thin, 1] = y
+                thinned[n_thin, 2] = z
+                n_thin += 1
+            if on_row and u % stride == 0:
+                sparse[n_sparse, 0] = x
+                sparse[n_sparse, 1] = y
+                sparse[n_sparse, 2] = z
+                n_sparse += 1
+            if boxed:
+                ok = True
+                for a in range(3):
+                    c = R[a, 0] * np.float64(x) + R[a, 1] * np.float64(y) + R[a, 2] * np.float64(z) + t[a]
+                    if c < lo[a] or c > hi[a]:
+                        ok = False
+                        break
+                allowed[v, u] = ok
+            i += 1
+    return n_thin, n_sparse
+
+
+def cloud_views(depth: np.ndarray, x_factor: np.ndarray, y_factor: np.ndarray, hash_values: np.ndarray,
+                threshold: float, stride: int, box=None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """What a detection takes from the cloud of depth (H, W) float32, in one pass without the whole cloud: (the
+    valid pixels' points whose hash_values (one per valid pixel, row-major) are below threshold, the points of
+    the valid pixels whose row and column are multiples of stride, and with box = (R, t, lo, hi) the (H, W) bool
+    mask of the valid pixels whose point p has R p + t in [lo, hi], else None). Points as `backproject_valid`
+    makes them, each list in row-major order: `backproject_valid`'s cloud masked by `hash_values < threshold`, by
+    the stride test on its pixels and by `in_box`."""
+    count = len(hash_values)
+    thinned = np.empty((count, 3), dtype=np.float32)
+    sparse = np.empty((count, 3), dtype=np.float32)
+    boxed = box is not None
+    R, t, lo, hi = (np.asarray(a, dtype=np.float64) for a in box) if boxed else (np.eye(3), np.zeros(3),
+                                                                                np.zeros(3), np.zeros(3))
+    allowed = np.zeros(depth.shape if boxed else (1, 1), dtype=np.bool_)
+    with _LOCK:
+        n_thin, n_sparse = _cloud_views(depth, x_factor, y_factor, hash_values, np.float32(threshold), int(stride),
+                                        np.ascontiguousarray(R), np.ascontiguousarray(t), lo, hi, boxed, thinned,
+                                        sparse, allowed)
+    return thinned[:n_thin], sparse[:n_sparse], allowed if boxed else None
+
+
 def backproject_valid(depth: np.ndarray, x_factor: np.ndarray, y_factor: np.ndarray, row_counts: np.ndarray):
     """(points (N, 3) float32, pixels (N, 2) int64) of the valid pixels of depth (H, W) float32, row-major;
     row_counts: (H,) valid pixels per row; x_factor (W,), y_factor (H,) float32 (u - cx) / fx, (v - cy) / fy."""
@@ -639,6 +698,11 @@ def warm_up() -> None:
     nms_walk(np.zeros((1, 3)), np.eye(3)[None], np.ones(1, np.bool_), np.ones(1, np.int8), np.zeros(1, np.int64), 0,
              0, 1, 0.03, 0.5)
     take_below(np.zeros((1, 3), np.float32), np.zeros(1, np.float32), 1.0, np.zeros((1, 3), np.float32))
+    for writeable in (True, False):
+        depth = np.ones((1, 1), np.float32)
+        depth.flags.writeable = writeable
+        for box in (None, (np.eye(3), np.zeros(3), -np.ones(3), np.ones(3))):
+            cloud_views(depth, np.zeros(1, np.float32), np.zeros(1, np.float32), np.zeros(1, np.float32), 1.0, 2, box)
     one_index = np.zeros(1, np.int64)
     ball_query(np.zeros((1, 3), np.float32), np.zeros((1, 3)), 1.0, 1, True, 13.0, one_index, one_index + 1,
                np.zeros((1, 1), np.int64), np.zeros(1, np.int64))

@@ -24,14 +24,14 @@ from flexlog import compiled
 from flexlog.checkpoint import load_log
 from flexlog.decode import DecodeConfig, decode
 from flexlog.detection import Detection
-from flexlog.geometry import Intrinsics, check_depth, depth_to_points, project, valid_depth_mask
+from flexlog.geometry import Intrinsics, check_depth, project
 from flexlog.grasp import GraspSet, nms, nms_checked
 from flexlog.gripper import GripperModel, PointChecker, plane_depth_limit
 from flexlog.guidance import MASKABLE, Click, Graspness, GuidanceRequest, Heatmap, Uniform, select_centres
 from flexlog.heatmap_net import GRASPNESS_KIND, HeatmapNet, load_heatmap
 from flexlog.inputs import check_detect_inputs
 from flexlog.model import LocalGraspModel
-from flexlog.pointops import fit_support_plane
+from flexlog.pointops import detection_clouds, fit_support_plane
 from flexlog.regions import RegionConfig, make_regions
 from flexlog.runtime import (
     RUNTIMES,
@@ -281,22 +281,25 @@ class FlexLoG:
             clock = now
 
         depth = check_depth(depth, intrinsics)
-        points_C, pixels = depth_to_points(depth, intrinsics)
-        # The collision filter's cloud and the support plane, fitted once: the collision filter and a click's
-        # segment both use it (only computed for them).
-        sparse = points_C[_stride_mask(pixels, cfg.collision_stride)] if cfg.collision_filter \
-            or (cfg.support_plane and isinstance(guidance, Click)) else None
+        # From one pass over the image: the cloud the regions are cut from (thinned here unless a voxel grid
+        # comes first), the collision filter's cloud at collision_stride, and the workspace's pixels for guidance
+        # whose budget goes inside it.
+        region_cfg = cfg.region
+        keep = region_cfg.cloud_points if region_cfg.voxel is None else None
+        if region_cfg.voxel is None:
+            region_cfg = dataclasses.replace(region_cfg, cloud_points=None)
+        box = None
+        if cfg.workspace and X_WC is not None and isinstance(guidance, MASKABLE):
+            X = np.asarray(X_WC, dtype=np.float64)
+            box = (X[:3, :3], X[:3, 3], np.asarray(cfg.workspace[0::2]), np.asarray(cfg.workspace[1::2]))
+        cloud, sparse, allowed = detection_clouds(depth, intrinsics, keep, cfg.collision_stride, box)
         plane = None
-        if cfg.support_plane and sparse is not None:
+        if cfg.support_plane and (cfg.collision_filter or isinstance(guidance, Click)):
             # The plane from every 32nd point of the sparse cloud: a table holds tens of thousands of points, and
             # a thinned fit finds the same plane. The collision filter and a click's segment both use it.
             plane = fit_support_plane(sparse[::32], cfg.plane_threshold, rng=np.random.default_rng(seed))
         lap("cloud")
         max_centres = None if isinstance(guidance, Uniform) else cfg.max_regions
-        allowed = None
-        if cfg.workspace and X_WC is not None and isinstance(guidance, MASKABLE):  # the budget goes inside it
-            allowed = valid_depth_mask(depth)  # depth_to_points lists these pixels in row-major order
-            allowed[allowed] = _in_workspace(points_C, X_WC, cfg.workspace)  # a mask write, not a scatter
         log_model, heatmap_model, graspness_model = self._runners  # built by detect
         centres = select_centres(guidance, depth, intrinsics, heatmap_model=heatmap_model,
                                  graspness_model=graspness_model,
@@ -313,7 +316,7 @@ class FlexLoG:
         if len(centres.points_C) == 0:
             timings["total"] = time.perf_counter() - start
             return result
-        regions = make_regions(points_C, centres, cfg.region, plane=plane, min_off_plane=cfg.min_off_plane,
+        regions = make_regions(cloud, centres, region_cfg, plane=plane, min_off_plane=cfg.min_off_plane,
                                plane_threshold=cfg.plane_threshold)
         kept = np.nonzero(regions.keep)[0]
         result.n_regions = len(kept)
@@ -424,13 +427,6 @@ def _torch_threads(n: int):
     finally:
         if torch.get_num_threads() != before:
             torch.set_num_threads(before)
-
-
-def _stride_mask(pixels: np.ndarray, s: int) -> np.ndarray:
-    """(N,) bool: the points whose pixel's row and column are multiples of s."""
-    if s & (s - 1) == 0:  # a power of two: a bit test, cheaper than %
-        return ((pixels[:, 0] | pixels[:, 1]) & (s - 1)) == 0
-    return (pixels[:, 0] % s == 0) & (pixels[:, 1] % s == 0)
 
 
 def _in_box(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

@@ -110,6 +110,22 @@ def backproject(u: np.ndarray, v: np.ndarray, z: np.ndarray, intrinsics: Intrins
     return np.stack([(u - intrinsics.cx) * z / intrinsics.fx, (v - intrinsics.cy) * z / intrinsics.fy, z], axis=-1)
 
 
+def valid_row_counts(depth: np.ndarray) -> np.ndarray:
+    """(H,) the valid pixels of each row of a checked depth image, or a DepthError when it has none."""
+    row_counts = np.count_nonzero(valid_depth_mask(depth), axis=1)
+    if row_counts.sum() == 0:
+        raise DepthError("depth image has no valid pixel (all 0, NaN or inf)")
+    return row_counts
+
+
+def pixel_factors(intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """((W,), (H,)) float32 (u - cx) / fx and (v - cy) / fy: a pixel's point is (x_factor[u] z, y_factor[v] z, z),
+    `backproject` in float32 (within 1e-7 m of it)."""
+    k = intrinsics
+    return (((np.arange(k.width) - k.cx) / k.fx).astype(np.float32),
+            ((np.arange(k.height) - k.cy) / k.fy).astype(np.float32))
+
+
 def depth_to_points(depth: np.ndarray, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
     """Valid pixels of `depth` as points.
 
@@ -117,17 +133,11 @@ def depth_to_points(depth: np.ndarray, intrinsics: Intrinsics) -> tuple[np.ndarr
     order. Raises DepthError when no pixel is valid.
     """
     depth = check_depth(depth, intrinsics)
-    valid = valid_depth_mask(depth)
-    row_counts = np.count_nonzero(valid, axis=1)
-    if row_counts.sum() == 0:
-        raise DepthError("depth image has no valid pixel (all 0, NaN or inf)")
-    # `backproject` in float32 with per-column / per-row factors (within 1e-7 m of it).
-    k = intrinsics
-    x_factor = ((np.arange(k.width) - k.cx) / k.fx).astype(np.float32)
-    y_factor = ((np.arange(k.height) - k.cy) / k.fy).astype(np.float32)
+    row_counts = valid_row_counts(depth)
+    x_factor, y_factor = pixel_factors(intrinsics)
     if compiled.enabled():  # the same numbers in one pass
         return compiled.backproject_valid(np.ascontiguousarray(depth), x_factor, y_factor, row_counts)
-    v, u = np.nonzero(valid)
+    v, u = np.nonzero(valid_depth_mask(depth))
     z = depth[v, u]
     points = np.empty((len(z), 3), dtype=np.float32)
     points[:, 0] = x_factor[u] * z

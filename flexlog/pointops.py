@@ -74,6 +74,29 @@ def thin(points: np.ndarray, keep: int) -> np.ndarray:
     return points[thin_mask(n, keep)]
 
 
+def detection_clouds(depth: np.ndarray, intrinsics, keep: int | None, stride: int, box=None):
+    """(thin(cloud, keep) (all of it when keep is None), the cloud of the pixels whose row and column are multiples
+    of stride, and with box = (R, t, lo, hi) the (H, W) bool mask of the valid pixels whose point p has R p + t in
+    [lo, hi], else None) of depth (H, W), checked, whose cloud is `geometry.depth_to_points`'. One compiled pass
+    without the whole cloud where the kernels are on (`compiled.cloud_views`); the same arrays otherwise."""
+    from flexlog.geometry import depth_to_points, pixel_factors, valid_depth_mask, valid_row_counts
+
+    if compiled.enabled():
+        n = int(valid_row_counts(depth).sum())
+        threshold = np.float32(keep / n) if keep is not None and keep < n else np.float32(np.inf)
+        return compiled.cloud_views(np.ascontiguousarray(depth), *pixel_factors(intrinsics), _hash_values(n),
+                                    threshold, stride, box)
+    points, pixels = depth_to_points(depth, intrinsics)
+    on_grid = (pixels[:, 0] % stride == 0) & (pixels[:, 1] % stride == 0)
+    allowed = None
+    if box is not None:
+        R, t, lo, hi = (np.asarray(a, dtype=np.float64) for a in box)
+        allowed = valid_depth_mask(depth)
+        p = points.astype(np.float64) @ R.T + t
+        allowed[allowed] = np.all((p >= lo) & (p <= hi), axis=1)
+    return (points if keep is None else thin(points, keep)), points[on_grid], allowed
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # Farthest point sampling
 

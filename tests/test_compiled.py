@@ -269,3 +269,32 @@ def test_flexlog_compiled_0_turns_the_kernels_off():
     out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "FLEXLOG_COMPILED": "0"},
                          capture_output=True, text=True, check=True).stdout.strip()
     assert out == "False"
+
+
+@needs_numba
+@pytest.mark.parametrize("keep, stride, boxed", [(5000, 2, True), (None, 3, False), (10**6, 1, True)])
+def test_detection_clouds_match_the_plain_path(plain, keep, stride, boxed):
+    from flexlog.geometry import Intrinsics, depth_to_points
+    from flexlog.pointops import detection_clouds, thin
+
+    rng = np.random.default_rng(5)
+    intrinsics = Intrinsics(160, 120, 150.0, 150.0, 79.5, 59.5)
+    depth = rng.uniform(0.5, 0.9, intrinsics.shape).astype(np.float32)
+    depth[rng.random(intrinsics.shape) < 0.2] = 0.0  # holes, as a depth camera has
+    depth[5, 7] = np.nan
+    depth.flags.writeable = False  # as a camera image often comes
+    X = np.eye(4)
+    X[:3, :3] = Rotation.from_euler("xyz", [0.3, -0.2, 0.1]).as_matrix()
+    X[:3, 3] = [0.1, 0.0, 0.2]
+    box = (X[:3, :3], X[:3, 3], np.array([-0.2, -0.1, 0.0]), np.array([0.2, 0.1, 1.0])) if boxed else None
+    got = detection_clouds(depth, intrinsics, keep, stride, box)
+    expected = plain(detection_clouds, depth, intrinsics, keep, stride, box)
+    for a, b in zip(got, expected, strict=True):
+        assert (a is None) == (b is None)
+        if a is not None:
+            np.testing.assert_array_equal(a, b)
+    points, pixels = depth_to_points(depth, intrinsics)
+    np.testing.assert_array_equal(got[0], points if keep is None else thin(points, keep))
+    np.testing.assert_array_equal(got[1], points[(pixels[:, 0] % stride == 0) & (pixels[:, 1] % stride == 0)])
+    if boxed:
+        assert 0 < got[2].sum() < len(points) and not got[2][depth == 0].any()
