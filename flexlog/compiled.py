@@ -1,7 +1,8 @@
-"""Compiled CPU kernels (numba) for the hot loops: the depth image's back-projection and workspace mask, the heatmap
-guidance's per-cell peaks, the thinning of the cloud, the ball query of the regions and its row ranges, the
-farthest point sampling of the regions, the k nearest neighbours and the neighbour max-pool and spread of the
-Local Grasp model, the gripper-box point counts of `flexlog.gripper.check_grasps`, and the greedy NMS walk.
+"""Compiled CPU kernels (numba) for the hot loops: the depth image's back-projection and workspace mask, the
+detection's clouds in one pass, the heatmap guidance's per-cell peaks, the thinning of the cloud, the ball query
+of the regions and its row ranges, the farthest point sampling of the regions, the k nearest neighbours and the
+neighbour max-pool and spread of the Local Grasp model, the gripper-box point counts of
+`flexlog.gripper.check_grasps`, and the greedy NMS walk.
 
 The optional fast backend of `flexlog.pointops` and `flexlog.gripper` (every point op keeps its plain
 torch / numpy path, and these kernels give the same results). `AVAILABLE` is False when numba cannot be imported
