@@ -371,7 +371,7 @@ def _backproject_valid(depth, x_factor, y_factor, offsets, points, pixels):
                 at += 1
 
 
-@njit(cache=True, boundscheck=False, nogil=True)  # the guidance network runs beside it (`FlexLoG.detect`)
+@njit(cache=True, boundscheck=False)
 def _cloud_views(depth, x_factor, y_factor, hash_values, threshold, stride, R, t, lo, hi, boxed, thinned, sparse,
                  allowed):
     H, W = depth.shape

@@ -10,10 +10,8 @@ model -> decode -> restriction to the target (box / mask / click guidance) -> co
 observed points with the gripper boxes -> NMS -> ranking. Knows nothing of Drake (`flexlog/system.py` adapts it).
 """
 
-import concurrent.futures
 import contextlib
 import dataclasses
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -37,7 +35,6 @@ from flexlog.pointops import detection_clouds, fit_support_plane
 from flexlog.regions import RegionConfig, make_regions
 from flexlog.runtime import (
     RUNTIMES,
-    OnnxHeatmap,
     available_cores,
     check_runtime,
     default_runtime,
@@ -255,17 +252,7 @@ class FlexLoG:
         return self.config.threads or available_cores()
 
     def _detect_with_fallback(self, depth, intrinsics, guidance, X_WC, seed, rgb) -> Detection:
-        # The guidance network needs the image only: under ONNX Runtime it runs on a second thread while this one
-        # cuts the clouds (both release the GIL).
-        _, heatmap_model, graspness_model = self._runners
-        net = heatmap_model if isinstance(guidance, Heatmap) else graspness_model \
-            if isinstance(guidance, Graspness) else None
-        pending = _beside().submit(net, depth, intrinsics, rgb) if isinstance(net, OnnxHeatmap) else None
-        try:
-            detection = self._detect(depth, intrinsics, guidance, X_WC, seed, rgb, pending)
-        finally:
-            if pending is not None:
-                concurrent.futures.wait([pending])  # never left running into the next detection
+        detection = self._detect(depth, intrinsics, guidance, X_WC, seed, rgb)
         if len(detection.grasps) == 0 and isinstance(guidance, Heatmap | Graspness) and self.config.fallback_uniform:
             first = detection
             with _torch_threads(self._torch_threads(Uniform())):
@@ -281,9 +268,7 @@ class FlexLoG:
         return detection
 
     def _detect(self, depth: np.ndarray, intrinsics: Intrinsics, guidance: GuidanceRequest,
-                X_WC: np.ndarray | None, seed: int, rgb: np.ndarray | None,
-                pending: concurrent.futures.Future | None = None) -> Detection:
-        """One detection; pending: the guidance network's map of this image, computed on another thread."""
+                X_WC: np.ndarray | None, seed: int, rgb: np.ndarray | None) -> Detection:
         cfg = self.config
         timings: dict[str, float] = {}
         clock = time.perf_counter()
@@ -296,15 +281,6 @@ class FlexLoG:
             clock = now
 
         depth = check_depth(depth, intrinsics)
-        log_model, heatmap_model, graspness_model = self._runners  # built by detect
-        if pending is not None:  # the guidance network's map, running beside: select_centres waits for it
-            def from_pending(*_, **__):
-                return pending.result()
-
-            if isinstance(guidance, Heatmap):
-                heatmap_model = from_pending
-            else:
-                graspness_model = from_pending
         # From one pass over the image: the cloud the regions are cut from (thinned here unless a voxel grid
         # comes first), the collision filter's cloud at collision_stride, and the workspace's pixels for guidance
         # whose budget goes inside it.
@@ -324,6 +300,7 @@ class FlexLoG:
             plane = fit_support_plane(sparse[::32], cfg.plane_threshold, rng=np.random.default_rng(seed))
         lap("cloud")
         max_centres = None if isinstance(guidance, Uniform) else cfg.max_regions
+        log_model, heatmap_model, graspness_model = self._runners  # built by detect
         centres = select_centres(guidance, depth, intrinsics, heatmap_model=heatmap_model,
                                  graspness_model=graspness_model,
                                  max_centres=max_centres, seed=seed, rgb=rgb, allowed=allowed, plane=plane)
@@ -450,18 +427,6 @@ def _torch_threads(n: int):
     finally:
         if torch.get_num_threads() != before:
             torch.set_num_threads(before)
-
-
-_BESIDE: tuple[int, concurrent.futures.ThreadPoolExecutor] | None = None
-
-
-def _beside() -> concurrent.futures.ThreadPoolExecutor:
-    """One worker thread for the guidance network, made again in a forked process (whose threads did not
-    survive the fork)."""
-    global _BESIDE
-    if _BESIDE is None or _BESIDE[0] != os.getpid():
-        _BESIDE = (os.getpid(), concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="flexlog-guidance"))
-    return _BESIDE[1]
 
 
 def _in_box(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

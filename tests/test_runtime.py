@@ -9,7 +9,7 @@ from rendered import rendered_view
 from flexlog import runtime
 from flexlog.detector import FlexLoG, FlexLoGConfig
 from flexlog.geometry import depth_to_points
-from flexlog.guidance import Graspness, Heatmap, Uniform, select_centres
+from flexlog.guidance import Heatmap, Uniform, select_centres
 from flexlog.heatmap_net import predict_heatmap
 from flexlog.model import LocalGraspModel, LoGConfig
 from flexlog.regions import make_regions
@@ -138,34 +138,3 @@ def test_detect_leaves_the_callers_torch_threads_as_they_were(shipped):
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
-
-
-def test_the_guidance_network_beside_the_cloud_gives_the_sequential_detection(shipped):
-    # Under ONNX Runtime the heatmap (graspness) network runs on a second thread during the cloud's pass; a plain
-    # callable around the same session runs in line. Same grasps, and the network's errors still reach the caller.
-    _, view, intrinsics = rendered_view()
-    beside = FlexLoG(shipped.model, shipped.heatmap_model, FlexLoGConfig(runtime="onnx"),
-                     graspness_model=shipped.graspness_model)
-    inline = FlexLoG(shipped.model, shipped.heatmap_model, FlexLoGConfig(runtime="onnx"),
-                     graspness_model=shipped.graspness_model)
-    _, heatmap_runner, graspness_runner = inline.runners()
-    assert isinstance(heatmap_runner, runtime.OnnxHeatmap)
-    inline._runners = (inline._runners[0], lambda *a, **k: heatmap_runner(*a, **k),
-                       lambda *a, **k: graspness_runner(*a, **k))
-    for guidance in (Heatmap(), Graspness()):
-        a = beside.detect(view.depth, intrinsics, guidance, X_WC=view.X_WC)
-        b = inline.detect(view.depth, intrinsics, guidance, X_WC=view.X_WC)
-        assert len(a.grasps) > 10
-        np.testing.assert_array_equal(a.grasps.to_rows(), b.grasps.to_rows())
-        np.testing.assert_array_equal(a.guidance_heatmap, b.guidance_heatmap)
-
-    class Broken(runtime.OnnxHeatmap):
-        def __call__(self, *args, **kwargs):
-            raise RuntimeError("the network failed")
-
-    broken = FlexLoG(shipped.model, shipped.heatmap_model, FlexLoGConfig(runtime="onnx"))
-    broken.runners()
-    runner = Broken.__new__(Broken)
-    broken._runners = (broken._runners[0], runner, None)
-    with pytest.raises(RuntimeError, match="the network failed"):
-        broken.detect(view.depth, intrinsics, Heatmap(), X_WC=view.X_WC)
