@@ -444,7 +444,7 @@ def backproject_valid(depth: np.ndarray, x_factor: np.ndarray, y_factor: np.ndar
 
 @njit(cache=True, parallel=True)
 def _in_box(points, R, t, lo, hi, out):
-    """out[i] = lo <= R points[i] + t <= hi on every axis (in float64): `detector._in_workspace`'s mask."""
+    """out[i] = lo <= R points[i] + t <= hi on every axis (in float64): `pointops.in_box`."""
     for i in prange(len(points)):
         ok = True
         for a in range(3):
@@ -699,11 +699,10 @@ def warm_up() -> None:
     nms_walk(np.zeros((1, 3)), np.eye(3)[None], np.ones(1, np.bool_), np.ones(1, np.int8), np.zeros(1, np.int64), 0,
              0, 1, 0.03, 0.5)
     take_below(np.zeros((1, 3), np.float32), np.zeros(1, np.float32), 1.0, np.zeros((1, 3), np.float32))
-    for writeable in (True, False):
+    for writeable in (True, False):  # with or without a box, the kernel's argument types are the same
         depth = np.ones((1, 1), np.float32)
         depth.flags.writeable = writeable
-        for box in (None, (np.eye(3), np.zeros(3), -np.ones(3), np.ones(3))):
-            cloud_views(depth, np.zeros(1, np.float32), np.zeros(1, np.float32), np.zeros(1, np.float32), 1.0, 2, box)
+        cloud_views(depth, np.zeros(1, np.float32), np.zeros(1, np.float32), np.zeros(1, np.float32), 1.0, 2)
     one_index = np.zeros(1, np.int64)
     ball_query(np.zeros((1, 3), np.float32), np.zeros((1, 3)), 1.0, 1, True, 13.0, one_index, one_index + 1,
                np.zeros((1, 1), np.int64), np.zeros(1, np.int64))

@@ -31,7 +31,7 @@ from flexlog.guidance import MASKABLE, Click, Graspness, GuidanceRequest, Heatma
 from flexlog.heatmap_net import GRASPNESS_KIND, HeatmapNet, load_heatmap
 from flexlog.inputs import check_detect_inputs
 from flexlog.model import LocalGraspModel
-from flexlog.pointops import detection_clouds, fit_support_plane
+from flexlog.pointops import detection_clouds, fit_support_plane, in_box
 from flexlog.regions import RegionConfig, make_regions
 from flexlog.runtime import (
     RUNTIMES,
@@ -288,10 +288,8 @@ class FlexLoG:
         keep = region_cfg.cloud_points if region_cfg.voxel is None else None
         if region_cfg.voxel is None:
             region_cfg = dataclasses.replace(region_cfg, cloud_points=None)
-        box = None
-        if cfg.workspace and X_WC is not None and isinstance(guidance, MASKABLE):
-            X = np.asarray(X_WC, dtype=np.float64)
-            box = (X[:3, :3], X[:3, 3], np.asarray(cfg.workspace[0::2]), np.asarray(cfg.workspace[1::2]))
+        box = _workspace_box(X_WC, cfg.workspace) if cfg.workspace and X_WC is not None \
+            and isinstance(guidance, MASKABLE) else None
         cloud, sparse, allowed = detection_clouds(depth, intrinsics, keep, cfg.collision_stride, box)
         plane = None
         if cfg.support_plane and (cfg.collision_filter or isinstance(guidance, Click)):
@@ -390,7 +388,7 @@ class FlexLoG:
         # extent (an exact superset, and most of the cloud is table far from the grasps).
         reach = _gripper_reach(self.gripper, grasps)
         lo, hi = grasps.t.min(axis=0) - reach, grasps.t.max(axis=0) + reach
-        near = sparse[_in_box(sparse, lo, hi)]
+        near = sparse[in_box(sparse, np.eye(3), np.zeros(3), lo, hi)]
         if plane is not None:
             normal, point = plane
             limit = plane_depth_limit(grasps, point, normal, self.gripper, cfg.plane_clearance)
@@ -429,20 +427,15 @@ def _torch_threads(n: int):
             torch.set_num_threads(before)
 
 
-def _in_box(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """(N,) bool: the points (N, 3) inside the axis-aligned box [lo, hi]."""
-    if compiled.enabled():
-        return compiled.in_box(points, np.eye(3), np.zeros(3), lo, hi)
-    return np.all((points >= lo) & (points <= hi), axis=1)
+def _workspace_box(X_WC: np.ndarray, box: list[float]) -> tuple:
+    """(R_WC, p_WC, lower corner, upper corner): the workspace box of world-frame bounds [x0, x1, y0, y1, z0, z1]
+    as `pointops.in_box` takes it for camera-frame points."""
+    X = np.asarray(X_WC, dtype=np.float64)
+    return X[:3, :3], X[:3, 3], np.asarray(box[0::2], dtype=np.float64), np.asarray(box[1::2], dtype=np.float64)
 
 
 def _in_workspace(points_C: np.ndarray, X_WC: np.ndarray, box: list[float]) -> np.ndarray:
-    X = np.asarray(X_WC, dtype=np.float64)
-    if compiled.enabled():
-        return compiled.in_box(points_C, X[:3, :3], X[:3, 3], box[0::2], box[1::2])
-    p = np.asarray(points_C, dtype=np.float64) @ X[:3, :3].T + X[:3, 3]
-    lo, hi = np.asarray(box[0::2]), np.asarray(box[1::2])
-    return np.all((p >= lo) & (p <= hi), axis=1)
+    return in_box(points_C, *_workspace_box(X_WC, box))
 
 
 def _gripper_reach(gripper: GripperModel, grasps: GraspSet) -> float:

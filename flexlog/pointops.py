@@ -74,6 +74,15 @@ def thin(points: np.ndarray, keep: int) -> np.ndarray:
     return points[thin_mask(n, keep)]
 
 
+def in_box(points: np.ndarray, R: np.ndarray, t: np.ndarray, lo, hi) -> np.ndarray:
+    """(N,) bool: the points (N, 3) whose image R p + t (in float64) lies in the box [lo, hi] (`compiled.in_box`
+    where the kernels are on)."""
+    if compiled.enabled():
+        return compiled.in_box(points, R, t, lo, hi)
+    p = np.asarray(points, dtype=np.float64) @ np.asarray(R, dtype=np.float64).T + np.asarray(t, dtype=np.float64)
+    return np.all((p >= np.asarray(lo)) & (p <= np.asarray(hi)), axis=1)
+
+
 def detection_clouds(depth: np.ndarray, intrinsics, keep: int | None, stride: int, box=None):
     """(thin(cloud, keep) (all of it when keep is None), the cloud of the pixels whose row and column are multiples
     of stride, and with box = (R, t, lo, hi) the (H, W) bool mask of the valid pixels whose point p has R p + t in
@@ -90,10 +99,8 @@ def detection_clouds(depth: np.ndarray, intrinsics, keep: int | None, stride: in
     on_grid = (pixels[:, 0] % stride == 0) & (pixels[:, 1] % stride == 0)
     allowed = None
     if box is not None:
-        R, t, lo, hi = (np.asarray(a, dtype=np.float64) for a in box)
         allowed = valid_depth_mask(depth)
-        p = points.astype(np.float64) @ R.T + t
-        allowed[allowed] = np.all((p >= lo) & (p <= hi), axis=1)
+        allowed[allowed] = in_box(points, *box)
     return (points if keep is None else thin(points, keep)), points[on_grid], allowed
 
 
